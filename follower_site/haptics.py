@@ -9,12 +9,16 @@ coupling packet to send back in the ``Feedback``. It records a trace for experim
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from follower_site.sim_device import LagFollowerDevice
 from sim.tissue import ContactEnvironment
 from telecath.coupling import (DEFAULT_PARAMS, FORCE_SI, POSITION_SI, CouplingKind, FollowerCoupling, packet_from_wire,
                                packet_to_wire)
 from telecath.joints import Forces, Joints
 from telecath.messages import CouplingPacket, Mode
+
+MAX_TICK_S = 0.1  # a longer gap between ticks (a stalled loop) is integrated as this long
 
 TRACE_FIELDS = ("t", "x_ref_T", "x_meas_T", "x_cmd_T", "force_T", "force_R", "force_B",
                 "w_net_T", "w_net_R", "w_net_B", "w_split_T", "w_split_R", "w_split_B", "engaged")
@@ -49,7 +53,16 @@ class FollowerHaptics:
     """Follower port of the coupling for three DOFs, in interface units at its boundary."""
 
     def __init__(self, kind: CouplingKind | str = CouplingKind.DIRECT, rate_hz: float = 1000.0,
-                 params=DEFAULT_PARAMS, record: bool = False):
+                 params=DEFAULT_PARAMS, record: bool = False,
+                 servo_response: float | Callable[[float], float] = 1.0):
+        """servo_response: the largest fraction of its setpoint error the device's servo closes in
+        one tick, or a function of the tick's length in s giving it (``LagFollowerDevice.step_fraction``);
+        1 (the default) for a servo that may reach its setpoint within a tick. See
+        :func:`telecath.coupling.follower_step`."""
+        self._response = servo_response if callable(servo_response) else (lambda _dt, r=servo_response: r)
+        r = self._response(1.0 / rate_hz)
+        if not 0.0 < r <= 1.0:
+            raise ValueError(f"servo_response: must be in (0, 1], got {r!r}")
         self.coupling = FollowerCoupling(kind, params)
         self.kind = self.coupling.kind
         self.dt = 1.0 / rate_hz
@@ -59,10 +72,19 @@ class FollowerHaptics:
         self._epoch: int | None = None
         self._engaged = False
         self._x_ref: list[float] | None = None
+        self._last_now: float | None = None
 
     def step(self, now: float, mode: Mode, session: str | None, epoch: int, setpoint: Joints | None,
-             incoming: CouplingPacket | None, measured: Joints, force: Forces) -> Joints | None:
-        """The setpoint to servo this tick (None: leave the device alone)."""
+             incoming: CouplingPacket | None, measured: Joints, force: Forces,
+             rtt_s: float | None = None) -> Joints | None:
+        """The setpoint to servo this tick (None: leave the device alone).
+
+        The coupling integrates over the time since the last call (a loop that overran does not
+        lose time); the servo's next step is planned for the longer of that and one period, so a
+        loop that is running late plans for being late again. rtt_s: the measured round-trip time
+        to the master (s; None: not known yet)."""
+        dt = self.dt if self._last_now is None else min(max(now - self._last_now, 0.0), MAX_TICK_S)
+        self._last_now = now
         if session != self._session:
             self.coupling.forget_peer()
             self._session = session
@@ -78,7 +100,8 @@ class FollowerHaptics:
                 self._engaged, self._epoch = True, epoch
             if setpoint is not None:
                 self._x_ref = [v * s for v, s in zip(setpoint.as_tuple(), POSITION_SI)]
-            x = self.coupling.step(self._x_ref, f, packet_from_wire(incoming), self.dt)
+            x = self.coupling.step(self._x_ref, f, packet_from_wire(incoming), max(dt, 1e-6), x_meas,
+                                   min(1.0, self._response(max(dt, self.dt))), rtt_s)
             out = Joints.of(v / s for v, s in zip(x, POSITION_SI))
         if self.record:
             st = self.coupling.states

@@ -23,6 +23,10 @@ class LagFollowerDevice:
         self._sp = list(initial.as_tuple())
         self._t: float | None = None
 
+    def step_fraction(self, dt: float) -> float:
+        """The fraction of its setpoint error the lag closes in one tick of dt seconds."""
+        return 1.0 - math.exp(-dt / self.tau_s)
+
     def measured_js(self) -> Joints:
         return Joints.of(self._q)
 

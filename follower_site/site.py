@@ -144,7 +144,8 @@ class FollowerSite:
             self._enter_hold(now, safety.hold_reason or "watchdog", measured, already=True)
         if self.haptics is not None:
             setpoint = self.haptics.step(now, safety.mode, safety.bound_session, safety.engage_epoch, setpoint,
-                                         coupling_in, measured, device.measured_jf())
+                                         coupling_in, measured, device.measured_jf(),
+                                         self.rt.heartbeat.rtt.smoothed_s)
         if self._mechanism is not None:
             self._check_mechanism(now, measured, mode_before)
         if safety.mode == Mode.ENGAGED and setpoint is not None:

@@ -14,13 +14,15 @@ from dataclasses import dataclass
 
 from master_site import mapping
 from master_site.device import MasterDevice
-from telecath.coupling import (DEFAULT_PARAMS, FORCE_SI, POSITION_SI, MasterCoupling, packet_from_wire,
-                               packet_to_wire)
+from master_site.haptics import MasterHaptics
+from telecath.coupling import DEFAULT_PARAMS, packet_to_wire
 from telecath.joints import FORCE_NAMES, Forces, Joints
 from telecath.loop import LoopTimer, Periodic, StopFlag, run_fixed_rate
 from telecath.messages import Feedback, FollowerState, MasterCommand, Mode
 from telecath.site_runtime import SiteRuntime, new_session_id
 
+
+MAX_TICK_S = 0.1  # a longer gap between ticks (a stalled loop) is integrated as this long
 
 MASTER_TRACE_FIELDS = ("t", "handle_T", "handle_true_T", "setpoint_T", "render_T", "render_R", "render_B",
                        "w_net_T", "w_net_R", "w_net_B", "w_split_T", "w_split_R", "w_split_B", "engaged")
@@ -56,8 +58,8 @@ class MasterSite:
         self.mapping_config = mapping.MappingConfig(scale=config.scale, pedal_dofs=config.pedal_dofs,
                                                     max_speed=mapping.FOLLOWER_SPEED if config.rate_limit else None)
         self.mapping = mapping.initial_state(self.mapping_config)
-        self.coupling = MasterCoupling(config.coupling, config.coupling_params)
-        self._fb_seq_used = 0
+        self.haptics = MasterHaptics(config.coupling, config.coupling_params)
+        self.coupling = self.haptics.coupling
         self.trace: list[tuple] = []
         self.setpoint = Joints()
         self._reengage_at: float | None = None
@@ -68,6 +70,7 @@ class MasterSite:
         self.engage_events: list[dict] = []
         self.step_events: list[dict] = []
         self._last_handle: Joints | None = None
+        self._last_tick_at: float | None = None
 
         link = runtime.link
         self.command_pub = link.publisher("command")
@@ -99,6 +102,10 @@ class MasterSite:
 
     def tick(self, now: float) -> None:
         device, cfg = self.device, self.config
+        # The coupling integrates over the time since the last tick: a loop that overran loses no energy.
+        self._tick_dt = self.timer.period if self._last_tick_at is None else \
+            min(max(now - self._last_tick_at, 1e-6), MAX_TICK_S)
+        self._last_tick_at = now
         device.update(now)
         handle = device.measured_js()
         pedal = device.pedal_pressed()
@@ -147,15 +154,10 @@ class MasterSite:
         ``velocity``: the device's (filtered) velocity mapped to the follower's frame."""
         if not self.engaged:
             return Forces()
-        incoming = None
-        if fb is not None and fb.seq != self._fb_seq_used:
-            self._fb_seq_used = fb.seq
-            incoming = packet_from_wire(fb.coupling)
-        v = [a * b for a, b in zip(velocity.as_tuple(), POSITION_SI)]
-        f_fb = None if fb is None else [a * b for a, b in zip(fb.force.as_tuple(), FORCE_SI)]
-        f = self.coupling.step(v, f_fb, incoming, self.timer.period)
-        scale, clutched = self.mapping.scale.as_tuple(), self.mapping.clutched
-        return Forces(*(0.0 if clutched[i] else f[i] * scale[i] / FORCE_SI[i] for i in range(3)))
+        return self.haptics.render(None if fb is None else fb.seq, None if fb is None else fb.force,
+                                   None if fb is None else fb.coupling, velocity, self._tick_dt,
+                                   self.mapping.scale.as_tuple(), self.mapping.clutched,
+                                   self.rt.heartbeat.rtt.smoothed_s)
 
     def set_scale(self, dof: int, value: float) -> None:
         """Change one DOF's mapping scale while running; the setpoint does not jump."""

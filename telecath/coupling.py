@@ -51,10 +51,12 @@ class DofParams:
     master_damping: virtual damping at the master port (same units as b); with ``tdpa``
         it is the energy source that lets the follower overcome friction.
     drift_gain: 1/s, rate at which the follower's commanded position returns to the
-        master's position when passivity allows (tdpa), or in free space (wave).
+        master's position in free space, when passivity allows.
     drift_speed_max: bound on the drift-correction velocity (m/s or rad/s).
-    free_force: wave only: drift correction acts with weight max(0, 1 - |f_s|/free_force),
-        i.e. only in (near) free space, where it exchanges (almost) no energy.
+    free_force: drift correction acts with weight max(0, 1 - |f_s|/free_force) (wave: always;
+        tdpa: when it would push against f_s), i.e. only in (near) free space (N or N·m).
+    The tdpa-only bounds (force_rate, stiffness_bound, force_jump_bound, tank_*) are explained
+    where they are declared and in docs/coupling.md.
     """
 
     wave_impedance: float = 5.0
@@ -63,24 +65,39 @@ class DofParams:
     drift_speed_max: float = 0.02
     free_force: float = 0.05
     force_rate: float = 0.0  # tdpa master: after the PC cut the force, |f| recovers at most this fast (per s; 0: any)
+    stiffness_bound: float = 0.0  # tdpa follower: the environment's stiffest response (N/m or N·m/rad), see docs
+    force_jump_bound: float = 0.0  # tdpa follower: the largest force step not due to motion (N or N·m: friction flips)
+    tank_max: float = 0.0  # tdpa: a port's usable budget at zero round-trip time (J); more is dissipated (0: unbounded)
+    tank_min: float = 0.0  # tdpa: ... at long round-trip times (J, <= tank_max); see tank_size
+    tank_rtt: float = 0.005  # tdpa: round-trip time (s, > 0) over which the bound falls from tank_max towards tank_min
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.wave_impedance) and self.wave_impedance > 0):
             raise ValueError(f"wave_impedance: must be > 0, got {self.wave_impedance!r}")
-        for name in ("master_damping", "drift_gain", "drift_speed_max", "free_force", "force_rate"):
+        for name in ("master_damping", "drift_gain", "drift_speed_max", "free_force", "force_rate", "stiffness_bound",
+                     "force_jump_bound", "tank_max", "tank_min", "tank_rtt"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name}: must be finite and >= 0, got {value!r}")
+        if not self.tank_rtt > 0:
+            raise ValueError(f"tank_rtt: must be > 0 s, got {self.tank_rtt!r}")
+        if self.tank_min > self.tank_max:
+            raise ValueError(f"tank_min: must be <= tank_max, got {self.tank_min!r} > {self.tank_max!r}")
 
 
 # Defaults per DOF (T, R, B), tuned for the master/follower models of sim/ and master_site/.
 DEFAULT_PARAMS: tuple[DofParams, DofParams, DofParams] = (
+    # stiffness_bound T: the stiffest wall (2000 N/m) plus its damping over one 1 kHz tick, with margin;
+    # force_jump_bound: a Coulomb friction reversal (2 x 0.02 N insertion, 2 x 0.05 mN·m rotation), with
+    # margin; tank T: 300 µJ at zero round trip down to 30 µJ (about one master encoder count, 75 µm,
+    # at 0.4 N) at long ones (see docs/coupling.md).
     DofParams(wave_impedance=5.0, master_damping=5.0, drift_gain=10.0, drift_speed_max=0.02, free_force=0.05,
-              force_rate=30.0),
+              force_rate=30.0, stiffness_bound=5000.0, force_jump_bound=0.05, tank_max=3e-4, tank_min=3e-5,
+              tank_rtt=0.005),
     DofParams(wave_impedance=2e-4, master_damping=1e-4, drift_gain=10.0, drift_speed_max=0.5, free_force=2e-4,
-              force_rate=0.1),
+              force_rate=0.1, stiffness_bound=0.05, force_jump_bound=2e-4),
     DofParams(wave_impedance=2e-4, master_damping=1e-4, drift_gain=10.0, drift_speed_max=0.5, free_force=2e-4,
-              force_rate=0.1),
+              force_rate=0.1, stiffness_bound=0.05, force_jump_bound=2e-4),
 )
 
 
@@ -112,16 +129,19 @@ class PortState:
     dissipated: float = 0.0  # energy removed by the passivity controller (J)
     x: float = 0.0  # follower only: commanded position (m or rad)
     x_ref_prev: float | None = None  # follower only: previous master position
-    f_prev: float = 0.0  # master only: the force of the last tick (tdpa recovery rate limit)
+    x_meas_prev: float | None = None  # follower only: measured position at the previous tick
+    f_prev: float = 0.0  # the force of the last tick: master, tdpa recovery rate limit; follower, measured
     reserve: float = 0.0  # wave follower only: energy its matching damper absorbed, not yet spent on drift (J)
+    burned: float = 0.0  # tdpa: budget above tank_max dissipated (J, cumulative)
 
     def packet(self) -> PortPacket:
         return PortPacket(0.0, self.e_in, self.e_out, self.wave_sent)
 
     @property
     def observed_split(self) -> float:
-        """TDPA observer: energy the peer put in (as heard) minus the energy this port let out (J)."""
-        return self.peer_e_in - self.e_out
+        """TDPA observer: energy the peer put in (as heard) minus the energy this port let out
+        and the energy its tank bound dissipated (J)."""
+        return self.peer_e_in - self.e_out - self.burned
 
     @property
     def observed_net(self) -> float:
@@ -154,6 +174,31 @@ def _received_wave(state: PortState, incoming: PortPacket | None, dt: float) -> 
     return w, energy
 
 
+def tank_size(p: DofParams, rtt_s: float | None) -> float:
+    """TDPA: the most budget a port may hold (J; 0: unbounded) for a round-trip time (s; None:
+    not known yet, read as long): ``tank_min + (tank_max - tank_min)·exp(-rtt/tank_rtt)``.
+    Energy held across a long round trip comes back late, as fuel for an oscillation; across a
+    short one it lets a port yield before its peer's refund arrives."""
+    if p.tank_max <= 0:
+        return 0.0
+    if rtt_s is None:
+        return p.tank_min
+    return p.tank_min + (p.tank_max - p.tank_min) * math.exp(-max(0.0, rtt_s) / p.tank_rtt)
+
+
+def _budget(p: DofParams, state: PortState, rtt_s: float | None) -> tuple[PortState, float]:
+    """TDPA: the energy this port may still let out (J, >= 0), i.e. its split observer: what the
+    peer put in, as heard, minus what this port let out and what the tank bound dissipated.
+    Budget above :func:`tank_size` is dissipated for good, so no port holds a large store of
+    old energy that could feed a sustained oscillation or be released at once."""
+    level = state.observed_split
+    cap = tank_size(p, rtt_s)
+    if cap > 0 and level > cap:
+        state = replace(state, burned=state.burned + level - cap)
+        level = cap
+    return state, max(0.0, level)
+
+
 def _account(state: PortState, power_in: float, dt: float) -> PortState:
     """Add power flowing into the channel (W) over dt to e_in or e_out."""
     e = power_in * dt
@@ -164,8 +209,8 @@ def _account(state: PortState, power_in: float, dt: float) -> PortState:
 
 # ---------------------------------------------------------------------------- master port
 def master_step(kind: CouplingKind, p: DofParams, state: PortState, v_m: float, f_fb: float | None,
-                incoming: PortPacket | None, dt: float, v_smooth: float | None = None
-                ) -> tuple[PortState, float, PortPacket]:
+                incoming: PortPacket | None, dt: float, v_smooth: float | None = None,
+                rtt_s: float | None = None) -> tuple[PortState, float, PortPacket]:
     """One tick of the master port of one DOF.
 
     v_m: handle velocity mapped to port units, for the energy bookkeeping: with an encoder,
@@ -174,6 +219,7 @@ def master_step(kind: CouplingKind, p: DofParams, state: PortState, v_m: float, 
     v_smooth: a filtered velocity for the damping terms and the wave transform (default v_m).
     f_fb: the follower's measured force as last received (None when there is none or it is
     stale; read as 0); incoming: the follower's packet if a new one arrived this tick.
+    rtt_s: the measured round-trip time (s), for the tdpa tank (:func:`tank_size`).
     Returns (state, force on the handle, packet out).
     """
     state = _heard(state, incoming)
@@ -198,8 +244,8 @@ def master_step(kind: CouplingKind, p: DofParams, state: PortState, v_m: float, 
             if abs(f) > bound:
                 f = math.copysign(bound, f)
         out = f * v_m * dt  # energy the channel would hand to the operator this tick
+        state, allowed = _budget(p, state, rtt_s)
         if out > 0:
-            allowed = max(0.0, state.peer_e_in - state.e_out)
             if out > allowed:
                 # Passivity controller (impedance type): a variable damper along v_m removes the excess.
                 f_pc = f * (allowed / out)
@@ -213,15 +259,24 @@ def master_step(kind: CouplingKind, p: DofParams, state: PortState, v_m: float, 
 # ---------------------------------------------------------------------------- follower port
 def follower_reset(state: PortState, x: float) -> PortState:
     """(Re-)engage at the measured position ``x``: no jump, energies kept."""
-    return replace(state, x=x, x_ref_prev=None, wave_last=0.0)
+    return replace(state, x=x, x_ref_prev=None, x_meas_prev=None, wave_last=0.0)
 
 
 def follower_step(kind: CouplingKind, p: DofParams, state: PortState, x_ref: float, f_s: float,
-                  incoming: PortPacket | None, dt: float) -> tuple[PortState, float, PortPacket]:
+                  incoming: PortPacket | None, dt: float, x_meas: float | None = None,
+                  servo_response: float = 1.0, rtt_s: float | None = None) -> tuple[PortState, float, PortPacket]:
     """One tick of the follower port of one DOF.
 
     x_ref: the master's mapped position as last accepted (port units); f_s: the measured
-    environment force on the tool; incoming: the master's packet if a new one arrived.
+    environment force on the tool; incoming: the master's packet if a new one arrived;
+    x_meas: the tool's measured position (default: where the port last commanded it, i.e. an
+    ideal servo). ``direct`` and ``tdpa`` book the power at the tool, ``f_s`` times the measured
+    step: with a servo that lags its setpoint, booking the commanded motion instead would make
+    the servo's own work look like energy coming back from the environment.
+    servo_response: the largest fraction of its setpoint error the follower's servo closes in
+    one tick (1: it may reach the setpoint within the tick; a first-order lag of time constant
+    tau closes 1 - exp(-dt/tau)). The passivity controller plans the next tick with it.
+    rtt_s: the measured round-trip time (s), for the tdpa tank (:func:`tank_size`).
     Returns (state, commanded follower position, packet out).
     """
     state = _heard(state, incoming)
@@ -252,23 +307,43 @@ def follower_step(kind: CouplingKind, p: DofParams, state: PortState, x_ref: flo
         state = replace(state, x=x, x_ref_prev=x_ref)
         return state, x, PortPacket(w, state.e_in, state.e_out, state.wave_sent)
 
+    # The work at the tool over the last tick: the measured step times the mean of the forces
+    # measured at its ends (exact for a spring).
+    if x_meas is None:
+        x_meas = state.x
+    if state.x_meas_prev is not None:
+        state = _account(state, 0.5 * (state.f_prev + f_s) * (x_meas - state.x_meas_prev) / dt, dt)
+    state = replace(state, x_meas_prev=x_meas, f_prev=f_s)
     if kind is CouplingKind.DIRECT:
-        v = (x_ref - state.x) / dt
         x = x_ref
     else:
         prev = state.x_ref_prev if state.x_ref_prev is not None else x_ref
-        v_cmd = (x_ref - prev) / dt
-        v = v_cmd + _clip(p.drift_gain * (prev - state.x), p.drift_speed_max)
-        out = -f_s * v * dt  # energy the channel would hand to the environment this tick
-        if out > 0:
-            allowed = max(0.0, state.peer_e_in - state.e_out)
-            if out > allowed:
-                # Passivity controller (admittance type): slow the commanded motion; the position
-                # given up is drift, returned later when the energy budget allows.
-                state = replace(state, dissipated=state.dissipated + out - allowed)
-                v = v * (allowed / out)
-        x = state.x + v * dt
-    state = _account(state, f_s * v, dt)
+        v_drift = _clip(p.drift_gain * (prev - state.x), p.drift_speed_max)
+        if v_drift * f_s < 0 and p.free_force > 0:
+            # Drift correction that would push against the environment: free space only, so in
+            # contact the follower moves with the master and can hand the wall's energy back.
+            v_drift *= max(0.0, 1.0 - abs(f_s) / p.free_force)
+        v = (x_ref - prev) / dt + v_drift
+        lead = state.x + v * dt - x_meas  # where the servo is sent, relative to where it is
+        # Passivity controller (admittance type) on the command: the servo moves by d, at most
+        # r·s·lead in the next tick (r = servo_response; it does not overshoot), against a force
+        # that changes by at most k·|d| + j (k = stiffness_bound, j = force_jump_bound), so the
+        # energy booked next tick (the mean force times d) is at most
+        # -f_s·d + (k·d^2 + j·|d|)/2 ; choose the largest s in [0, 1] within the budget.
+        # The position given up is drift, returned later when the budget allows.
+        state, allowed = _budget(p, state, rtt_s)
+        step = servo_response * lead
+        a = 0.5 * p.stiffness_bound * step * step
+        b = -f_s * step + 0.5 * p.force_jump_bound * abs(step)
+        if a + b > allowed:
+            if a > 0:
+                s = (-b + math.sqrt(b * b + 4.0 * a * allowed)) / (2.0 * a)
+            else:
+                s = allowed / b  # here a == 0, so b > allowed >= 0
+            s = max(0.0, min(1.0, s))
+            state = replace(state, dissipated=state.dissipated + (a + b) - (a * s * s + b * s))
+            lead *= s
+        x = x_meas + lead
     state = replace(state, x=x, x_ref_prev=x_ref)
     return state, x, state.packet()
 
@@ -292,14 +367,14 @@ class _Ports:
 class MasterCoupling(_Ports):
     """The master port for the three DOFs; holds the states and calls :func:`master_step`."""
 
-    def step(self, v_m, f_fb, incoming, dt: float, v_smooth=None) -> list[float]:
+    def step(self, v_m, f_fb, incoming, dt: float, v_smooth=None, rtt_s: float | None = None) -> list[float]:
         """v_m (3,), f_fb (3,) or None, incoming: list of 3 PortPacket or None, v_smooth (3,) or None
         -> force (3,), port units. See :func:`master_step`."""
         forces = []
         for i in range(3):
             self.states[i], f, self.packets[i] = master_step(
                 self.kind, self.params[i], self.states[i], v_m[i], None if f_fb is None else f_fb[i],
-                None if incoming is None else incoming[i], dt, None if v_smooth is None else v_smooth[i])
+                None if incoming is None else incoming[i], dt, None if v_smooth is None else v_smooth[i], rtt_s)
             forces.append(f)
         return forces
 
@@ -315,12 +390,16 @@ class FollowerCoupling(_Ports):
         self.states = [PortState(x=s.x) for s in self.states]
         self.packets = [PortPacket(), PortPacket(), PortPacket()]
 
-    def step(self, x_ref, f_s, incoming, dt: float) -> list[float]:
+    def step(self, x_ref, f_s, incoming, dt: float, x_meas=None, servo_response: float = 1.0,
+             rtt_s: float | None = None) -> list[float]:
+        """x_ref (3,), f_s (3,), incoming: 3 PortPacket or None, x_meas (3,) or None -> commanded
+        position (3,), port units. See :func:`follower_step`."""
         out = []
         for i in range(3):
             self.states[i], x, self.packets[i] = follower_step(
                 self.kind, self.params[i], self.states[i], x_ref[i], f_s[i],
-                None if incoming is None else incoming[i], dt)
+                None if incoming is None else incoming[i], dt, None if x_meas is None else x_meas[i],
+                servo_response, rtt_s)
             out.append(x)
         return out
 

@@ -79,14 +79,15 @@ def follower_parts(args: argparse.Namespace, limits, rate_hz: float):
     if args.wall_stiffness is None:
         if args.coupling == "direct" and not args.trace:
             return LagFollowerDevice(limits=limits), None  # exactly the plain follower
-        return LagFollowerDevice(limits=limits), FollowerHaptics(args.coupling, rate_hz=rate_hz,
-                                                                 record=bool(args.trace))
-    haptics = FollowerHaptics(args.coupling, rate_hz=rate_hz, record=bool(args.trace))
-    from sim.tissue import ContactEnvironment, TissueWall
+        device = LagFollowerDevice(limits=limits)
+    else:
+        from sim.tissue import ContactEnvironment, TissueWall
 
-    wall = TissueWall(position_mm=_float(args.wall_position, "--wall-position"),
-                      stiffness_n_per_m=wall_stiffness(args.wall_stiffness))
-    return ContactFollowerDevice(ContactEnvironment(wall=wall), limits=limits), haptics
+        wall = TissueWall(position_mm=_float(args.wall_position, "--wall-position"),
+                          stiffness_n_per_m=wall_stiffness(args.wall_stiffness))
+        device = ContactFollowerDevice(ContactEnvironment(wall=wall), limits=limits)
+    return device, FollowerHaptics(args.coupling, rate_hz=rate_hz, record=bool(args.trace),
+                                   servo_response=device.step_fraction)
 
 
 def write_trace(args: argparse.Namespace, node) -> None:
@@ -96,12 +97,12 @@ def write_trace(args: argparse.Namespace, node) -> None:
     import numpy as np
 
     from follower_site.haptics import TRACE_FIELDS
-    from master_site.site import MASTER_TRACE_FIELDS
+    from master_site.site import MASTER_TRACE_FIELDS, MasterSite
 
-    if hasattr(node, "haptics"):
-        rows, fields = (node.haptics.trace if node.haptics is not None else []), TRACE_FIELDS
-    else:
+    if isinstance(node, MasterSite):
         rows, fields = node.trace, MASTER_TRACE_FIELDS
+    else:
+        rows, fields = (node.haptics.trace if node.haptics is not None else []), TRACE_FIELDS
     data = np.asarray(rows, dtype=float).reshape(-1, len(fields))
     with open(args.trace, "wb") as fh:
         np.savez(fh, **{name: data[:, i] for i, name in enumerate(fields)})

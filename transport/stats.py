@@ -94,10 +94,12 @@ class StreamStats:
 class RttWindow:
     """Round-trip samples (s) over a sliding window of the last ``size`` samples."""
 
-    def __init__(self, size: int = 2000):
+    def __init__(self, size: int = 2000, smoothing: float = 0.2):
         self._lock = threading.Lock()
         self._samples: deque[float] = deque(maxlen=size)
         self.count = 0
+        self._smoothing = smoothing
+        self.smoothed_s: float | None = None  # exponentially weighted mean of the samples (s); None before any
 
     def add(self, rtt_s: float) -> None:
         if rtt_s < 0:  # clock misuse; never silently fold into the statistics
@@ -105,6 +107,8 @@ class RttWindow:
         with self._lock:
             self._samples.append(rtt_s)
             self.count += 1
+            prev = self.smoothed_s
+            self.smoothed_s = rtt_s if prev is None else prev + self._smoothing * (rtt_s - prev)
 
     def percentiles_ms(self) -> dict[str, float | None]:
         with self._lock:

@@ -5,7 +5,7 @@ import pytest
 from tests.conftest import last_json_line, run_cli
 
 KEYS = ("verdict", "energy_min_j", "force_peak_n", "force_rms_n", "position_error_rms_mm", "oscillation_growth",
-        "free_space_error_mm", "force_tracking_ratio")
+        "free_space_error_mm", "force_tracking_ratio", "force_ripple_n")
 
 
 def test_tdpa_contact_without_delay_is_stable_passive_and_transparent(tmp_path):
@@ -33,6 +33,19 @@ def test_direct_coupling_goes_unstable_with_100_ms_delay():
     assert result["verdict"] == "unstable"
     assert result["oscillation_growth"] > 1.0
     assert min(result["energy_min_j"].values()) < -1e-3
+
+
+@pytest.mark.slow
+def test_tdpa_stays_stable_at_500_ms_with_jitter_and_bursty_loss():
+    """The intercity case of the acceptance list, over Zenoh between two processes."""
+    proc = run_cli("experiment", "contact", "--coupling", "tdpa", "--delay", "500ms", "--jitter", "20ms",
+                   "--loss", "20%", "--burst", "4", "--json", "--rate", "500", timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    result = last_json_line(proc.stdout)
+    assert result["verdict"] == "stable", result
+    assert min(result["energy_min_j"].values()) >= -1e-6
+    assert result["free_space_error_mm"] < 1.0
+    assert result["follower_holds"] == 0, result["dropped"]
 
 
 def test_contact_rejects_a_wall_stiffness_outside_the_range():

@@ -2,22 +2,29 @@
 
 import math
 import random
+from dataclasses import replace
 
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from telecath.coupling import (DEFAULT_PARAMS, CouplingKind, DofParams, PortPacket, PortState, follower_step,
-                               master_step)
+                               master_step, tank_size)
 
 DT = 1e-3
 P = DEFAULT_PARAMS[0]
 
 
-def run_two_port(kind, velocities, delays_m2f, delays_f2m, wall=0.002, k=1000.0):
-    """A 1-DOF master port driven by a velocity sequence, a follower port against a spring wall
-    (position servo: the follower is where it is commanded), packets delayed by the given numbers
-    of ticks (None: lost). Returns the per-tick observers [(master state, follower state)]."""
+def run_two_port(kind, velocities, delays_m2f, delays_f2m, wall=0.002, k=1000.0, servo_lag_ticks=None,
+                 coulomb=0.0):
+    """A 1-DOF master port driven by a velocity sequence, a follower port against a spring wall,
+    packets delayed by the given numbers of ticks (None: lost). The follower's servo is ideal
+    (the tool is where it was commanded) or, with ``servo_lag_ticks``, a first-order lag of that
+    time constant that ignores the load (a stiff, non-backdrivable servo: an active element).
+    ``coulomb``: insertion friction (N), regularized over 1 mm/s as in sim.tissue.
+    Returns the per-tick observers [(master state, follower state)]."""
+    alpha = None if servo_lag_ticks is None else 1.0 - math.exp(-1.0 / servo_lag_ticks)
+    x_tool = 0.0
     m, f = PortState(), PortState()
     x_m = 0.0
     to_f: dict[int, list] = {}
@@ -41,8 +48,15 @@ def run_two_port(kind, velocities, delays_m2f, delays_f2m, wall=0.002, k=1000.0)
         pkt_f = None
         if incoming_f is not None:
             x_ref, pkt_f = incoming_f
-        f_env = -k * (x_f - wall) if x_f > wall else 0.0
-        f, x_f, out_f = follower_step(kind, P, f, x_ref, f_env, pkt_f, DT)
+        x_before = x_tool
+        if alpha is None:
+            x_tool = x_f
+        else:
+            x_tool += alpha * (x_f - x_tool)
+        f_env = -k * (x_tool - wall) if x_tool > wall else 0.0
+        f_env -= coulomb * math.tanh((x_tool - x_before) / DT / 1e-3)
+        f, x_f, out_f = follower_step(kind, P, f, x_ref, f_env, pkt_f, DT,
+                                      None if alpha is None else x_tool, 1.0 if alpha is None else alpha)
         d = delays_f2m[n % len(delays_f2m)]
         if d is not None:
             to_m.setdefault(n + d, []).append((f_env, out_f))
@@ -121,3 +135,91 @@ def test_passive_under_random_delay_loss_and_reordering(kind, m2f, f2m, seed, k)
     assert worst >= -1e-12
     if kind is CouplingKind.TDPA:
         assert min(min(m.observed_split, f.observed_split) for m, f in hist) >= -1e-12
+
+
+def test_tdpa_books_the_power_at_the_tool_not_the_command():
+    """Behind a lagging servo the commanded motion leads the tool: booking f_s times the commanded
+    step would count the servo's own work as energy from the environment. The port books
+    f_s times the measured step (force at the step's end), so its net is the environment's
+    energy exchange (the mean force over each step: exact for the spring)."""
+    p = replace(P, tank_max=0.0, tank_min=0.0)
+    f = PortState(peer_e_in=1.0)  # plenty of budget: the controller stays out of the way
+    x_tool, k, wall, alpha = 0.0, 1000.0, 0.0005, 1.0 - math.exp(-1.0 / 20)
+    true_in = commanded_in = 0.0
+    f_prev = x_cmd_prev = 0.0
+    for n in range(4000):
+        x_ref = 0.002 * math.sin(2 * math.pi * 1.5 * n * DT) + 0.001
+        x_before = x_tool
+        f, x_cmd, _ = follower_step(CouplingKind.TDPA, p, f, x_ref, f_prev, None, DT, x_tool, alpha)
+        commanded_in += f_prev * (x_cmd - x_cmd_prev)  # the force now times the commanded step
+        x_cmd_prev = x_cmd
+        x_tool += alpha * (x_cmd - x_tool)
+        f_env = -k * (x_tool - wall) if x_tool > wall else 0.0
+        true_in += 0.5 * (f_prev + f_env) * (x_tool - x_before)  # exact for the spring
+        f_prev = f_env
+    f, _, _ = follower_step(CouplingKind.TDPA, p, f, x_ref, f_prev, None, DT, x_tool, alpha)  # books the last step
+    booked = f.e_in - f.e_out
+    assert abs(true_in) < 1e-5  # the spring stores and returns: ~0 J net over whole cycles
+    assert booked == pytest.approx(true_in, abs=1e-9)
+    assert commanded_in > true_in + 1e-4  # the lag would have looked like an energy source
+
+
+@settings(max_examples=15, deadline=None)
+@given(m2f=delays, f2m=delays, seed=st.integers(min_value=0, max_value=10_000),
+       k=st.floats(min_value=100.0, max_value=2000.0), lag=st.integers(min_value=2, max_value=40),
+       coulomb=st.sampled_from([0.0, 0.02]))
+def test_tdpa_stays_passive_behind_a_lagging_servo(m2f, f2m, seed, k, lag, coulomb):
+    """With the servo's response and the environment's bounds (stiffness, friction reversals) the
+    follower's controller plans each tick so that the observers never dip below zero."""
+    hist = run_two_port(CouplingKind.TDPA, push_and_wiggle(n=1500, seed=seed), m2f, f2m, k=k,
+                        servo_lag_ticks=lag, coulomb=coulomb)
+    assert min(min(m.observed_split, f.observed_split) for m, f in hist) >= -1e-12
+    assert min(min(m.observed_net, f.observed_net) for m, f in hist) >= -1e-12
+
+
+def test_tdpa_drift_correction_does_not_push_into_a_wall():
+    """In contact, drift (the master ahead of the follower) is not corrected by pushing deeper:
+    the follower keeps moving with the master, so the wall's energy can flow back when the
+    master retreats. In free space the same drift is corrected."""
+    state = PortState(peer_e_in=1.0, x=0.010, x_ref_prev=0.013, x_meas_prev=0.010)
+    s, x, _ = follower_step(CouplingKind.TDPA, P, state, 0.013, -1.0, None, DT, 0.010)
+    assert x == pytest.approx(0.010, abs=1e-9)
+    s, x, _ = follower_step(CouplingKind.TDPA, P, state, 0.013, 0.0, None, DT, 0.010)
+    assert x == pytest.approx(0.010 + P.drift_speed_max * DT)
+    # a drift that retreats from the wall is always corrected
+    state = replace(state, x_ref_prev=0.008)
+    s, x, _ = follower_step(CouplingKind.TDPA, P, state, 0.008, -1.0, None, DT, 0.010)
+    assert x == pytest.approx(0.010 - P.drift_speed_max * DT)
+
+
+def test_tank_bound_dissipates_budget_above_it_for_good():
+    p = replace(P, tank_max=1e-4, tank_min=1e-4, master_damping=0.0, force_rate=0.0)
+    state = PortState(peer_e_in=5e-4)
+    # the master's force would hand the operator 1e-3 J this tick; only the tank's 1e-4 J may go
+    s, f, _ = master_step(CouplingKind.TDPA, p, state, -1.0, -1.0, None, DT)
+    assert s.burned == pytest.approx(4e-4)
+    assert s.e_out == pytest.approx(1e-4)
+    assert f * -1.0 * DT == pytest.approx(1e-4)  # the force was scaled to the tank's content
+    assert s.observed_split == pytest.approx(0.0, abs=1e-15)
+    # new energy from the peer refills the tank only up to its bound; burned never decreases
+    s2, _, _ = master_step(CouplingKind.TDPA, p, s, 0.0, 0.0, PortPacket(0.0, 2e-3, 0.0, 0.0), DT)
+    assert s2.burned >= s.burned
+    assert s2.observed_split == pytest.approx(1e-4)
+
+
+def test_tank_bound_never_costs_passivity():
+    hist = run_two_port(CouplingKind.TDPA, push_and_wiggle(), [80], [80], servo_lag_ticks=20, coulomb=0.02)
+    assert min(min(m.observed_split, f.observed_split) for m, f in hist) >= -1e-12
+    assert min(min(m.observed_net, f.observed_net) for m, f in hist) >= -1e-12
+    assert hist[-1][0].burned + hist[-1][1].burned > 0  # the bound was reached
+
+
+def test_tank_size_falls_with_the_round_trip_time():
+    p = replace(P, tank_max=3e-4, tank_min=3e-5, tank_rtt=0.01)
+    assert tank_size(p, 0.0) == pytest.approx(3e-4)
+    assert tank_size(p, 0.01) == pytest.approx(3e-5 + 2.7e-4 / math.e)
+    assert tank_size(p, 1.0) == pytest.approx(3e-5)
+    assert tank_size(p, None) == pytest.approx(3e-5)  # not measured yet: the cautious size
+    assert tank_size(replace(p, tank_max=0.0, tank_min=0.0), 0.0) == 0.0  # unbounded
+    with pytest.raises(ValueError, match="tank_min"):
+        DofParams(tank_max=1e-5, tank_min=1e-4)
