@@ -54,6 +54,9 @@ def add_contact_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-age", metavar="DURATION",
                         help="follower: drop commands older than this relative to the freshest (default: the "
                              "watchdog plus 6 x the largest --jitter, so jitter alone drops nothing)")
+    parser.add_argument("--lockstep", action="store_true",
+                        help="run both sites' haptic parts in this process on one simulated clock (sim.contact_loop): "
+                             "deterministic, about 2 s; no Zenoh, no safety gate, no OS scheduling")
     add_rate_argument(parser)
     add_impairment_arguments(parser)
 
@@ -76,6 +79,8 @@ def run_contact(args: argparse.Namespace) -> int:
         raise UserError("--watchdog: must be > 0")
     jitter = max(spec.jitter_s for spec in profile.default.values())
     max_age = parse_duration(args.max_age, "--max-age") if args.max_age else watchdog + 6.0 * jitter
+    if args.lockstep:
+        return _run_contact_lockstep(args, rate, profile, stiffness, wall, duration)
     from transport.ports import free_tcp_port
 
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
@@ -112,6 +117,7 @@ def run_contact(args: argparse.Namespace) -> int:
                 child.stop()
     delay = {d: profile.default[d].delay_s for d in ("master_to_follower", "follower_to_master")}
     result = analyze_contact(log_dir, wall_mm=wall, delay_m2f_s=delay["master_to_follower"])
+    result["mode"] = "processes"
     follower_summary = _load_json(log_dir / "follower.json")
     # HOLDs while the master ran (its exit at the end shows up as a final "master_gone")
     holds = [e for e in follower_summary.get("hold_events") or [] if e.get("reason") != "master_gone"]
@@ -120,6 +126,36 @@ def run_contact(args: argparse.Namespace) -> int:
     result.update({"experiment": "contact", "coupling": args.coupling, "wall_stiffness_n_per_m": stiffness,
                    "wall_position_mm": wall, "duration_s": duration, "rate_hz": rate,
                    "impairment": profile.to_dict(), "logs": str(log_dir)})
+    if args.json:
+        print(json.dumps(result))
+    else:
+        _print_contact(result)
+    return 0
+
+
+def _run_contact_lockstep(args: argparse.Namespace, rate: float, profile, stiffness: float, wall: float,
+                          duration: float) -> int:
+    """``--lockstep``: the same script and metrics from :func:`sim.contact_loop.simulate_contact`."""
+    import numpy as np
+
+    from sim.contact_loop import ContactRun, simulate_contact
+
+    run = ContactRun(coupling=args.coupling, m2f=profile.spec_for("master_to_follower", "command"),
+                     f2m=profile.spec_for("follower_to_master", "feedback"), seed=args.seed, wall_mm=wall,
+                     wall_stiffness=stiffness, duration_s=duration, rate_hz=rate)
+    master, follower = simulate_contact(run)
+    try:
+        result = analyze_traces(master, follower, wall_mm=wall, delay_m2f_s=run.m2f.delay_s)
+    except ValueError as exc:
+        raise UserError(f"lockstep run: {exc}") from None
+    if args.keep_logs:
+        out = Path(args.keep_logs)
+        out.mkdir(parents=True, exist_ok=True)
+        np.savez(out / "master.npz", **master)
+        np.savez(out / "follower.npz", **follower)
+    result.update({"mode": "lockstep", "experiment": "contact", "coupling": args.coupling,
+                   "wall_stiffness_n_per_m": stiffness, "wall_position_mm": wall, "duration_s": duration,
+                   "rate_hz": rate, "impairment": profile.to_dict(), "logs": args.keep_logs})
     if args.json:
         print(json.dumps(result))
     else:
@@ -149,21 +185,32 @@ def analyze_contact(log_dir: Path, wall_mm: float, delay_m2f_s: float) -> dict:
     """The contact experiment's metrics from the two sites' traces (see docs/coupling.md)."""
     import numpy as np
 
-    from sim.operator import ContactScript
-
     try:
         m = dict(np.load(log_dir / "master.npz"))
         f = dict(np.load(log_dir / "follower.npz"))
     except (FileNotFoundError, ValueError) as exc:
         raise UserError(f"a site wrote no trace ({exc}); see the logs in {log_dir}") from None
+    try:
+        return analyze_traces(m, f, wall_mm, delay_m2f_s)
+    except ValueError as exc:
+        raise UserError(f"{exc}; see the logs in {log_dir}") from None
+
+
+def analyze_traces(m: dict, f: dict, wall_mm: float, delay_m2f_s: float) -> dict:
+    """The metrics from a master and a follower trace (dicts of arrays, one clock; see
+    ``MASTER_TRACE_FIELDS`` and ``follower_site.haptics.TRACE_FIELDS``). ValueError if unusable."""
+    import numpy as np
+
+    from sim.operator import ContactScript
+
     if len(m["t"]) < 100 or len(f["t"]) < 100:
-        raise UserError(f"traces too short; see the logs in {log_dir}")
+        raise ValueError("traces too short")
     script = ContactScript(wall_mm=wall_mm)
     t0 = float(m["t"][0])
     ft = f["t"]
     engaged = f["engaged"] > 0.5
     if not engaged.any():
-        raise UserError(f"the follower never engaged; see the logs in {log_dir}")
+        raise ValueError("the follower never engaged")
     t_end = float(min(ft[-1], m["t"][-1] + delay_m2f_s))
 
     # Free-space stop: the follower's error at the end of the pause (the pause reached it after the delay).
@@ -195,6 +242,15 @@ def analyze_contact(log_dir: Path, wall_mm: float, delay_m2f_s: float) -> dict:
     wall_force = float(np.mean(force[f_late])) if f_late.any() else None
     ratio = felt / wall_force if (felt is not None and wall_force and abs(wall_force) > 1e-3) else None
 
+    # Ripple of the force on the handle late in the hold: RMS about its 50 ms running mean.
+    ripple = None
+    rendered = m["render_T"][m_late]
+    n_avg = max(1, int(round(0.05 / max(float(np.median(np.diff(mt))), 1e-6))))
+    if len(rendered) > 3 * n_avg:
+        smooth = np.convolve(rendered, np.ones(n_avg) / n_avg, mode="valid")
+        offset = (n_avg - 1) // 2
+        ripple = float(np.sqrt(np.mean((rendered[offset:offset + len(smooth)] - smooth) ** 2)))
+
     def energy_min(trace, prefix):
         return float(min(trace[f"{prefix}_{d}"].min() for d in ("T", "R", "B")))
 
@@ -212,6 +268,7 @@ def analyze_contact(log_dir: Path, wall_mm: float, delay_m2f_s: float) -> dict:
         "oscillation_growth": r(growth, 4),
         "oscillation_mm": {"early": r(early_amp), "late": r(late_amp)},
         "force_tracking_ratio": r(ratio, 4),
+        "force_ripple_n": r(ripple),
         "felt_force_n": r(felt),
         "wall_force_n": r(wall_force),
         "contact_at_s": r(t_contact - t0 if t_contact is not None else None, 3),
@@ -225,8 +282,9 @@ def _print_contact(result: dict) -> None:
     table = Table(title=f"telecath experiment contact — {result['coupling']}, {result['impairment']}")
     table.add_column("metric")
     table.add_column("value")
-    for key in ("verdict", "energy_min_j", "force_peak_n", "force_rms_n", "position_error_rms_mm",
-                "free_space_error_mm", "oscillation_growth", "oscillation_mm", "force_tracking_ratio", "logs"):
+    for key in ("mode", "verdict", "energy_min_j", "force_peak_n", "force_rms_n", "position_error_rms_mm",
+                "free_space_error_mm", "oscillation_growth", "oscillation_mm", "force_tracking_ratio",
+                "force_ripple_n", "logs"):
         value = result.get(key)
         table.add_row(key, json.dumps(value) if isinstance(value, dict) else str(value))
     Console().print(table)

@@ -1,0 +1,57 @@
+"""The contact experiment's acceptance cases in lockstep (sim.contact_loop): deterministic and
+about two seconds a run, so every coupling and impairment case runs in CI. The two-process
+experiment is checked by tests/integration/test_contact_experiment.py."""
+
+import pytest
+
+from sim.contact_loop import ContactRun, simulate_contact
+from telecath.experiment import analyze_traces
+from transport.impairment import ImpairmentSpec
+
+DELAY_100 = ImpairmentSpec(delay_s=0.1, jitter_s=0.002)  # 2 ms of jitter stands in for OS scheduling
+INTERCITY = ImpairmentSpec(delay_s=0.5, jitter_s=0.02, loss=0.2, burst=4)
+
+
+def contact(coupling, spec=ImpairmentSpec(), seed=1, **kwargs):
+    m, f = simulate_contact(ContactRun(coupling=coupling, m2f=spec, f2m=spec, seed=seed, **kwargs))
+    return analyze_traces(m, f, wall_mm=10.0, delay_m2f_s=spec.delay_s)
+
+
+def test_direct_coupling_is_unstable_with_100_ms_delay_and_creates_energy():
+    r = contact("direct", DELAY_100)
+    assert r["verdict"] == "unstable"
+    assert r["oscillation_growth"] > 1.2
+    assert min(r["energy_min_j"].values()) < -1e-2
+
+
+@pytest.mark.parametrize("coupling", ["tdpa", "wave"])
+def test_passive_couplings_are_stable_with_100_ms_delay(coupling):
+    r = contact(coupling, DELAY_100)
+    assert r["verdict"] == "stable"
+    assert min(r["energy_min_j"].values()) >= -1e-6
+    assert r["oscillation_mm"]["late"] < 0.05
+    assert r["force_peak_n"] > 0.1  # it did press into the wall
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_tdpa_is_stable_at_500_ms_with_jitter_and_bursty_loss(seed):
+    r = contact("tdpa", INTERCITY, seed=seed)
+    assert r["verdict"] == "stable"
+    assert min(r["energy_min_j"].values()) >= -1e-6
+    assert r["oscillation_mm"]["late"] < 0.1 / 1.5  # with margin against the verdict's threshold
+    assert r["free_space_error_mm"] < 1.0
+
+
+def test_tdpa_without_delay_is_transparent():
+    r = contact("tdpa")
+    assert r["verdict"] == "stable"
+    assert r["force_tracking_ratio"] == pytest.approx(1.0, abs=0.05)
+    assert r["force_peak_n"] > 0.9  # the hand's spring pushes 5 mm past the wall: about 1.1 N when transparent
+    assert r["free_space_error_mm"] < 0.1
+    assert r["position_error_rms_mm"] < 0.5
+
+
+def test_lockstep_runs_are_deterministic():
+    a = contact("tdpa", INTERCITY, seed=3)
+    b = contact("tdpa", INTERCITY, seed=3)
+    assert a == b
