@@ -4,7 +4,9 @@ Runs :func:`sim.contact_loop.simulate_contact` (deterministic, one process) for 
 coupling x delay x seed, with 2 ms jitter standing in for OS scheduling, once on an idle
 loop and once with loops that stall (``--stall-rate`` per tick, ``--stall-ticks`` long, both
 sites independently: a busy machine). Prints one row per case: the verdict counts, the late
-oscillation (mm RMS), the force ratio (felt / wall) and the force ripple on the handle (N RMS).
+oscillation (mm RMS), the wall force late in the hold (N; the hand's spring asks for about 1.1 N
+when the coupling is transparent), the force ratio (felt / wall) and the force ripple on the
+handle (N RMS).
 
     python benchmarks/coupling_sweep.py [--couplings tdpa,wave] [--delays 0,10,25,50,100,500] [--seeds 3]
 
@@ -50,8 +52,8 @@ def main() -> int:
     args = parser.parse_args()
     couplings = args.couplings.split(",")
     delays = [float(d) for d in args.delays.split(",")]
-    print(f"{'coupling':8s} {'delay':>6s} {'stalls':>6s} {'stable':>7s} {'late mm':>13s} {'ratio':>13s} "
-          f"{'ripple N':>13s} {'E min J':>10s}")
+    print(f"{'coupling':8s} {'delay':>6s} {'stalls':>6s} {'stable':>7s} {'late mm':>13s} {'wall N':>13s} "
+          f"{'ratio':>13s} {'ripple N':>13s} {'E min J':>10s}")
     t0 = time.perf_counter()
     for coupling in couplings:
         for delay in delays:
@@ -65,6 +67,7 @@ def main() -> int:
                 stable = sum(r["verdict"] == "stable" for r in rows)
                 print(f"{coupling:8s} {delay:5.0f}ms {'yes' if stalls else 'no':>6s} {stable:>4d}/{len(rows):<2d} "
                       f"{span(r['oscillation_mm']['late'] for r in rows):>13s} "
+                      f"{span(-r['wall_force_n'] for r in rows if r['wall_force_n'] is not None):>13s} "
                       f"{span(r['force_tracking_ratio'] for r in rows):>13s} "
                       f"{span(r['force_ripple_n'] for r in rows):>13s} "
                       f"{min(min(r['energy_min_j'].values()) for r in rows):>10.2e}", flush=True)
