@@ -70,12 +70,13 @@ class DofParams:
     tank_max: float = 0.0  # tdpa: a port's usable budget at zero round-trip time (J); more is dissipated (0: unbounded)
     tank_min: float = 0.0  # tdpa: ... at long round-trip times (J, <= tank_max); see tank_size
     tank_rtt: float = 0.005  # tdpa: round-trip time (s, > 0) over which the bound falls from tank_max towards tank_min
+    wave_servo_aim: float = 0.5  # wave follower: fraction of the gap to its wave position the servo is aimed to close per tick
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.wave_impedance) and self.wave_impedance > 0):
             raise ValueError(f"wave_impedance: must be > 0, got {self.wave_impedance!r}")
         for name in ("master_damping", "drift_gain", "drift_speed_max", "free_force", "force_rate", "stiffness_bound",
-                     "force_jump_bound", "tank_max", "tank_min", "tank_rtt"):
+                     "force_jump_bound", "tank_max", "tank_min", "tank_rtt", "wave_servo_aim"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name}: must be finite and >= 0, got {value!r}")
@@ -305,7 +306,13 @@ def follower_step(kind: CouplingKind, p: DofParams, state: PortState, x_ref: flo
         state = _account(state, f_s * v_w - b * v_w * v_w, dt)
         x = state.x + (v_w + v_c) * dt
         state = replace(state, x=x, x_ref_prev=x_ref)
-        return state, x, PortPacket(w, state.e_in, state.e_out, state.wave_sent)
+        # The wave identity holds for the velocity the port commands; a servo that lags its
+        # setpoint moves otherwise and, against a stiff wall, adds energy (see tdpa below; at
+        # 2000 N/m and 100 ms the contact went unstable). So aim the servo past x, to close
+        # wave_servo_aim of the gap per tick (all of it would make friction's steep velocity
+        # dependence an algebraic loop through the measured force: a dither).
+        target = x if x_meas is None else x_meas + (x - x_meas) * max(1.0, p.wave_servo_aim / servo_response)
+        return state, target, PortPacket(w, state.e_in, state.e_out, state.wave_sent)
 
     # The work at the tool over the last tick: the measured step times the mean of the forces
     # measured at its ends (exact for a spring).

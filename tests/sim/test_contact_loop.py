@@ -33,6 +33,15 @@ def test_passive_couplings_are_stable_with_100_ms_delay(coupling):
     assert r["force_peak_n"] > 0.1  # it did press into the wall
 
 
+@pytest.mark.parametrize("coupling", ["tdpa", "wave"])
+def test_passive_couplings_are_stable_against_the_stiffest_wall(coupling):
+    """2000 N/m: behind the lagging servo, a port that trusted its commanded motion would see
+    the servo's work as energy from the wall; wave then went unstable (growth 27)."""
+    r = contact(coupling, DELAY_100, wall_stiffness=2000.0)
+    assert r["verdict"] == "stable"
+    assert min(r["energy_min_j"].values()) >= -1e-6
+
+
 @pytest.mark.parametrize("seed", [1, 2])
 def test_tdpa_is_stable_at_500_ms_with_jitter_and_bursty_loss(seed):
     r = contact("tdpa", INTERCITY, seed=seed)
