@@ -66,3 +66,13 @@ def rate_from_args(args: argparse.Namespace) -> float:
 
 def session_from_args(args: argparse.Namespace) -> str:
     return keys.check_session_name(args.session)
+
+
+def stderr_progress():
+    """A rich progress bar on stderr (stdout stays for results, e.g. the JSON line)."""
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    return Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
+                    TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(),
+                    console=Console(stderr=True), transient=False)

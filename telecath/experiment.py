@@ -19,7 +19,8 @@ import time
 from pathlib import Path
 
 from telecath.cli_common import (add_impairment_arguments, add_rate_argument, add_session_argument,
-                                 impairment_argv, profile_from_args, rate_from_args, session_from_args)
+                                 impairment_argv, profile_from_args, rate_from_args, session_from_args,
+                                 stderr_progress)
 from telecath.coupling import COUPLING_KINDS
 from telecath.errors import UserError
 from telecath.site_procs import SiteChild
@@ -102,13 +103,18 @@ def run_contact(args: argparse.Namespace) -> int:
                                       "--trace", str(log_dir / "master.npz"),
                                       "--summary", str(log_dir / "master.json")], log_dir)
         master.wait_ready(READY_TIMEOUT_S)
-        deadline = time.monotonic() + duration + 20.0
-        while master.proc.poll() is None:
-            if follower.proc.poll() is not None:
-                raise UserError(f"follower site stopped unexpectedly: {follower.last_error()}")
-            if time.monotonic() > deadline:
-                raise UserError("master site did not finish in time")
-            time.sleep(0.2)
+        started = time.monotonic()
+        deadline = started + duration + 20.0
+        with stderr_progress() as progress:
+            task = progress.add_task(f"contact, {args.coupling}", total=duration)
+            while master.proc.poll() is None:
+                if follower.proc.poll() is not None:
+                    raise UserError(f"follower site stopped unexpectedly: {follower.last_error()}")
+                if time.monotonic() > deadline:
+                    raise UserError("master site did not finish in time")
+                progress.update(task, completed=min(duration, time.monotonic() - started))
+                time.sleep(0.2)
+            progress.update(task, completed=duration)
         if master.proc.returncode != 0:
             raise UserError(f"master site failed: {master.last_error()}")
     finally:

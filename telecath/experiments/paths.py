@@ -33,7 +33,7 @@ import numpy as np
 
 from follower_site.catheter_sim import DEFAULT_SHAFT_PLAY_R_DEG, DEFAULT_SHAFT_PLAY_T_MM, add_shaft_play_arguments
 from telecath.cli_common import (IMPAIRMENT_FLAGS, add_impairment_arguments, add_session_argument, impairment_argv,
-                                 profile_from_args, rate_from_args, session_from_args)
+                                 profile_from_args, rate_from_args, session_from_args, stderr_progress)
 from telecath.errors import UserError
 from telecath.experiments import metrics
 from telecath.units import parse_duration
@@ -431,15 +431,6 @@ def analyze_run(run: RunData, kinematics=None) -> dict:
 
 
 # ----------------------------------------------------------------------------- command
-def _progress():
-    from rich.console import Console
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
-    return Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
-                    TimeElapsedColumn(), TextColumn("left"), TimeRemainingColumn(),
-                    console=Console(stderr=True), transient=False)
-
-
 def _load_scenarios(names: list[str], repeat: int | None):
     from sim.scenario import load_scenario
 
@@ -479,7 +470,7 @@ def run(args: argparse.Namespace) -> int:
     total = sum(planned)
     started = time.monotonic()
     results = []
-    with _progress() as progress:
+    with stderr_progress() as progress:
         task = progress.add_task("paths", total=total)
         done = 0.0
         k = 0
