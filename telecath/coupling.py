@@ -91,7 +91,7 @@ DEFAULT_PARAMS: tuple[DofParams, DofParams, DofParams] = (
     # stiffness_bound T: the stiffest wall (2000 N/m) plus its damping over one 1 kHz tick, with margin;
     # force_jump_bound: a Coulomb friction reversal (2 x 0.02 N insertion, 2 x 0.05 mN·m rotation), with
     # margin; tank T: 300 µJ at zero round trip down to 30 µJ (about one master encoder count, 75 µm,
-    # at 0.4 N) at long ones (see docs/coupling.md).
+    # at 0.4 N) at long ones, from lockstep sweeps (see docs/coupling.md).
     DofParams(wave_impedance=5.0, master_damping=5.0, drift_gain=10.0, drift_speed_max=0.02, free_force=0.05,
               force_rate=30.0, stiffness_bound=5000.0, force_jump_bound=0.05, tank_max=3e-4, tank_min=3e-5,
               tank_rtt=0.005),
