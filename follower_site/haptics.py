@@ -16,9 +16,8 @@ from sim.tissue import ContactEnvironment
 from telecath.coupling import (DEFAULT_PARAMS, FORCE_SI, POSITION_SI, CouplingKind, FollowerCoupling, packet_from_wire,
                                packet_to_wire)
 from telecath.joints import Forces, Joints
+from telecath.loop import elapsed_tick
 from telecath.messages import CouplingPacket, Mode
-
-MAX_TICK_S = 0.1  # a longer gap between ticks (a stalled loop) is integrated as this long
 
 TRACE_FIELDS = ("t", "x_ref_T", "x_meas_T", "x_cmd_T", "force_T", "force_R", "force_B",
                 "w_net_T", "w_net_R", "w_net_B", "w_split_T", "w_split_R", "w_split_B", "engaged")
@@ -83,7 +82,7 @@ class FollowerHaptics:
         lose time); the servo's next step is planned for the longer of that and one period, so a
         loop that is running late plans for being late again. rtt_s: the measured round-trip time
         to the master (s; None: not known yet)."""
-        dt = self.dt if self._last_now is None else min(max(now - self._last_now, 0.0), MAX_TICK_S)
+        dt = elapsed_tick(self._last_now, now, self.dt)
         self._last_now = now
         if session != self._session:
             self.coupling.forget_peer()
@@ -100,7 +99,7 @@ class FollowerHaptics:
                 self._engaged, self._epoch = True, epoch
             if setpoint is not None:
                 self._x_ref = [v * s for v, s in zip(setpoint.as_tuple(), POSITION_SI)]
-            x = self.coupling.step(self._x_ref, f, packet_from_wire(incoming), max(dt, 1e-6), x_meas,
+            x = self.coupling.step(self._x_ref, f, packet_from_wire(incoming), dt, x_meas,
                                    min(1.0, self._response(max(dt, self.dt))), rtt_s)
             out = Joints.of(v / s for v, s in zip(x, POSITION_SI))
         if self.record:

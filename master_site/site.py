@@ -17,15 +17,20 @@ from master_site.device import MasterDevice
 from master_site.haptics import MasterHaptics
 from telecath.coupling import DEFAULT_PARAMS, packet_to_wire
 from telecath.joints import FORCE_NAMES, Forces, Joints
-from telecath.loop import LoopTimer, Periodic, StopFlag, run_fixed_rate
+from telecath.loop import LoopTimer, Periodic, StopFlag, elapsed_tick, run_fixed_rate
 from telecath.messages import Feedback, FollowerState, MasterCommand, Mode
 from telecath.site_runtime import SiteRuntime, new_session_id
 
 
-MAX_TICK_S = 0.1  # a longer gap between ticks (a stalled loop) is integrated as this long
-
 MASTER_TRACE_FIELDS = ("t", "handle_T", "handle_true_T", "setpoint_T", "render_T", "render_R", "render_B",
                        "w_net_T", "w_net_R", "w_net_B", "w_split_T", "w_split_R", "w_split_B", "engaged")
+
+
+def master_trace_row(now: float, handle_T: float, handle_true_T: float, setpoint_T: float, force: Forces,
+                     states, engaged: bool) -> tuple:
+    """One row of :data:`MASTER_TRACE_FIELDS` (mm, N/mN·m, J); ``states``: the coupling's port states."""
+    return (now, handle_T, handle_true_T, setpoint_T, *force.as_tuple(), *(s.observed_net for s in states),
+            *(s.observed_split for s in states), 1.0 if engaged else 0.0)
 
 
 @dataclass(frozen=True)
@@ -71,6 +76,7 @@ class MasterSite:
         self.step_events: list[dict] = []
         self._last_handle: Joints | None = None
         self._last_tick_at: float | None = None
+        self._tick_dt = self.timer.period
 
         link = runtime.link
         self.command_pub = link.publisher("command")
@@ -102,9 +108,7 @@ class MasterSite:
 
     def tick(self, now: float) -> None:
         device, cfg = self.device, self.config
-        # The coupling integrates over the time since the last tick: a loop that overran loses no energy.
-        self._tick_dt = self.timer.period if self._last_tick_at is None else \
-            min(max(now - self._last_tick_at, 1e-6), MAX_TICK_S)
+        self._tick_dt = elapsed_tick(self._last_tick_at, now, self.timer.period)  # for the coupling
         self._last_tick_at = now
         device.update(now)
         handle = device.measured_js()
@@ -165,12 +169,9 @@ class MasterSite:
 
     def _record(self, now: float, handle: Joints) -> None:
         dev = self.device
-        force = getattr(dev, "last_force", Forces())
-        st = self.coupling.states
         true = dev.true_js().T_mm if hasattr(dev, "true_js") else handle.T_mm
-        self.trace.append((now, handle.T_mm, true, self.setpoint.T_mm, *force.as_tuple(),
-                           *(s.observed_net for s in st), *(s.observed_split for s in st),
-                           1.0 if self.engaged else 0.0))
+        self.trace.append(master_trace_row(now, handle.T_mm, true, self.setpoint.T_mm,
+                                           getattr(dev, "last_force", Forces()), self.coupling.states, self.engaged))
 
     def mode(self) -> Mode:
         if self.engaged:

@@ -27,15 +27,16 @@ from follower_site.haptics import TRACE_FIELDS, ContactFollowerDevice, FollowerH
 from master_site import mapping
 from master_site.haptic_device import HapticMasterDevice
 from master_site.haptics import MasterHaptics
-from master_site.site import MASTER_TRACE_FIELDS
+from master_site.site import MASTER_TRACE_FIELDS, MasterConfig, master_trace_row
 from sim.operator import ContactScript, ImpedanceOperator
 from sim.tissue import ContactEnvironment, TissueWall
 from telecath.coupling import DEFAULT_PARAMS, packet_to_wire
 from telecath.joints import Forces, Joints
+from telecath.loop import elapsed_tick
 from telecath.messages import Mode
 from transport.impairment import ImpairmentModel, ImpairmentSpec
 
-FEEDBACK_TIMEOUT_S = 0.2  # as MasterConfig.feedback_timeout_s
+FEEDBACK_TIMEOUT_S = MasterConfig().feedback_timeout_s
 
 
 @dataclass(frozen=True)
@@ -129,7 +130,7 @@ class _Lockstep:
 
     def master_tick(self, now: float) -> None:
         dev = self.master_dev
-        dt = self.dt if self.master_last is None else now - self.master_last
+        dt = elapsed_tick(self.master_last, now, self.dt)
         self.master_last = now
         dev.update(now)
         handle = dev.measured_js()
@@ -143,7 +144,7 @@ class _Lockstep:
         port_velocity = Joints()
         if self.engaged:
             self.map_state, self.setpoint, _, port_velocity = mapping.step(
-                self.map_cfg, self.map_state, handle, dev.measured_jv(), True, dt)
+                self.map_cfg, self.map_state, handle, dev.measured_jv(), True, self.dt)  # as MasterSite
         self.cmd_seq += 1
         self.m2f.send(now, (self.cmd_seq, self.setpoint, self.engaged,
                             packet_to_wire(self.master.coupling.kind, self.master.coupling.packets)))
@@ -154,10 +155,8 @@ class _Lockstep:
                                        port_velocity, dt, self.map_state.scale.as_tuple(), self.map_state.clutched,
                                        self.rtt_s)
         dev.servo_jf(force)
-        st = self.master.coupling.states
-        self.master_rows.append((now, handle.T_mm, dev.true_js().T_mm, self.setpoint.T_mm, *dev.last_force.as_tuple(),
-                                 *(s.observed_net for s in st), *(s.observed_split for s in st),
-                                 1.0 if self.engaged else 0.0))
+        self.master_rows.append(master_trace_row(now, handle.T_mm, dev.true_js().T_mm, self.setpoint.T_mm,
+                                                 dev.last_force, self.master.coupling.states, self.engaged))
 
     def follower_tick(self, now: float) -> None:
         dev = self.follower_dev

@@ -129,14 +129,7 @@ def run_contact(args: argparse.Namespace) -> int:
     holds = [e for e in follower_summary.get("hold_events") or [] if e.get("reason") != "master_gone"]
     result["follower_holds"] = len(holds)
     result["dropped"] = follower_summary.get("dropped")
-    result.update({"experiment": "contact", "coupling": args.coupling, "wall_stiffness_n_per_m": stiffness,
-                   "wall_position_mm": wall, "duration_s": duration, "rate_hz": rate,
-                   "impairment": profile.to_dict(), "logs": str(log_dir)})
-    if args.json:
-        print(json.dumps(result))
-    else:
-        _print_contact(result)
-    return 0
+    return _report_contact(args, result, stiffness, wall, duration, rate, profile, str(log_dir))
 
 
 def _run_contact_lockstep(args: argparse.Namespace, rate: float, profile, stiffness: float, wall: float,
@@ -159,9 +152,16 @@ def _run_contact_lockstep(args: argparse.Namespace, rate: float, profile, stiffn
         out.mkdir(parents=True, exist_ok=True)
         np.savez(out / "master.npz", **master)
         np.savez(out / "follower.npz", **follower)
-    result.update({"mode": "lockstep", "experiment": "contact", "coupling": args.coupling,
-                   "wall_stiffness_n_per_m": stiffness, "wall_position_mm": wall, "duration_s": duration,
-                   "rate_hz": rate, "impairment": profile.to_dict(), "logs": args.keep_logs})
+    result["mode"] = "lockstep"
+    return _report_contact(args, result, stiffness, wall, duration, rate, profile, args.keep_logs)
+
+
+def _report_contact(args: argparse.Namespace, result: dict, stiffness: float, wall: float, duration: float,
+                    rate: float, profile, logs: str | None) -> int:
+    """Add the run's settings to ``result`` and print it (a JSON line with ``--json``, else a table)."""
+    result.update({"experiment": "contact", "coupling": args.coupling, "wall_stiffness_n_per_m": stiffness,
+                   "wall_position_mm": wall, "duration_s": duration, "rate_hz": rate,
+                   "impairment": profile.to_dict(), "logs": logs})
     if args.json:
         print(json.dumps(result))
     else:

@@ -7,6 +7,7 @@ import time
 from collections.abc import Callable
 
 _BIN_S = 5e-6
+MAX_TICK_S = 0.1  # a longer gap between ticks (a stalled loop) is integrated as this long
 _BINS = 4000  # up to 20 ms; anything larger lands in the last bin (max is kept exactly)
 
 
@@ -98,6 +99,14 @@ class Periodic:
         if now >= self.next_at:
             self.next_at = now + self.period
             self.action(now)
+
+
+def elapsed_tick(last: float | None, now: float, period: float) -> float:
+    """The time (s) a tick at ``now`` integrates over: since the tick at ``last`` (``period`` for
+    the first), at least 1 µs, at most :data:`MAX_TICK_S`; a loop that overran loses no time."""
+    if last is None:
+        return period
+    return min(max(now - last, 1e-6), MAX_TICK_S)
 
 
 def run_fixed_rate(timer: LoopTimer, stop: "StopFlag", tick: Callable[[float], None],

@@ -69,3 +69,12 @@ def test_run_fixed_rate_ticks_and_runs_side_tasks_at_their_rates():
     stop.set()
     run_fixed_rate(timer, stop, ticks.append, [], duration_s=None)
     assert len(ticks) == 100
+
+
+def test_elapsed_tick_is_the_time_since_the_last_tick_within_bounds():
+    from telecath.loop import MAX_TICK_S, elapsed_tick
+
+    assert elapsed_tick(None, 5.0, 0.001) == 0.001  # the first tick: one period
+    assert elapsed_tick(5.0, 5.004, 0.001) == pytest.approx(0.004)  # after an overrun: the real gap
+    assert elapsed_tick(5.0, 5.0, 0.001) == 1e-6  # never zero
+    assert elapsed_tick(5.0, 9.0, 0.001) == MAX_TICK_S  # a stall is capped
