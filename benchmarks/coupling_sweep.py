@@ -1,6 +1,6 @@
 """Contact stability and transparency of each coupling across one-way delays, in lockstep.
 
-Runs :func:`sim.contact_loop.simulate_contact` (deterministic, one process) for every
+Runs :func:`telecath.experiments.lockstep.simulate_contact` (deterministic, one process) for every
 coupling x delay x seed, with 2 ms jitter standing in for OS scheduling, once on an idle
 loop and once with loops that stall (``--stall-rate`` per tick, ``--stall-ticks`` long, both
 sites independently: a busy machine). Prints one row per case: the verdict counts, the late
@@ -23,8 +23,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from sim.contact_loop import ContactRun, simulate_contact  # noqa: E402
-from telecath.experiment import analyze_traces  # noqa: E402
+from telecath.experiments.contact import analyze_traces  # noqa: E402
+from telecath.experiments.lockstep import ContactRun, simulate_contact  # noqa: E402
 from transport.impairment import ImpairmentSpec  # noqa: E402
 
 

@@ -10,7 +10,7 @@ In one run, each for ``--seconds`` (default 10) at 1 kHz, on 127.0.0.1:
 (b) stack message-path RTT: the pinger sends real ``MasterCommand``s through
     ``SiteLink.publisher("command")``; the echo process receives them through a real
     ``SiteLink`` subscription (zero impairment: ImpairedInlet -> decode -> StreamStats),
-    validates each with ``FollowerSafety.on_command``, hands it to a mailbox deque and
+    validates each with ``CommandGate.check``, hands it to a mailbox deque and
     echoes a ``Feedback`` (command_seq = the command's seq) from the callback, without
     waiting for a control tick; the pinger receives it through its own SiteLink
     subscription. RTT = handler time of the feedback - time before building the command.
@@ -99,8 +99,8 @@ def _control_qos_kwargs() -> dict:
 
 def _bare_pad() -> bytes:
     """Padding so the bare ping is as large as an encoded MasterCommand of part (b)."""
-    from telecath.joints import Joints
-    from telecath.messages import MasterCommand, encode
+    from telecath.core.joints import Joints
+    from telecath.core.messages import MasterCommand, encode
 
     size = len(encode(MasterCommand(session_id=secrets.token_hex(8), seq=10**6, t_send=time.monotonic(),
                                     setpoint=Joints(), velocity=Joints(), engaged=True, engage_epoch=1)))
@@ -162,14 +162,15 @@ def _echo_bare(session, name: str):
 
 def _echo_stack(session, name: str):
     """(b): a real SiteLink subscription, validation, hand-off, and a Feedback echo from the callback."""
-    from follower_site.safety import FollowerSafety, SafetyConfig
-    from telecath.joints import Forces, Joints
-    from telecath.messages import Feedback
+    from follower_site.safety import CommandGate, SafetyConfig, Verdict
+    from telecath.core.joints import Forces, Joints
+    from telecath.core.messages import Feedback, Mode
     from transport.impairment import ImpairmentProfile
     from transport.link import SiteLink
 
     link = SiteLink(session, name, "follower", ImpairmentProfile())
-    safety = FollowerSafety(SafetyConfig())
+    safety = CommandGate(SafetyConfig())
+    mode = [Mode.IDLE]
     measured = Joints()
     no_force = Forces()
     mailbox: deque = deque()
@@ -182,8 +183,9 @@ def _echo_stack(session, name: str):
     def on_command(cmd, t_recv: float) -> None:
         t_in = clock()
         counters["received"] += 1
-        decision = safety.on_command(cmd, t_recv, measured)  # the validation
-        if decision.action == "apply":
+        verdict = safety.check(cmd, t_recv, measured, mode[0], lambda _sid: True)  # the validation
+        if isinstance(verdict, Verdict):
+            mode[0] = Mode.ENGAGED
             counters["accepted"] += 1
         else:
             counters["rejected"] += 1
@@ -195,7 +197,7 @@ def _echo_stack(session, name: str):
         counters["fb_seq"] += 1
         feedback_pub.put(Feedback(
             session_id=cmd.session_id, seq=counters["fb_seq"], t_send=clock(), force=no_force,
-            measured=measured, command_seq=cmd.seq, mode=safety.mode, engage_epoch=safety.engage_epoch,
+            measured=measured, command_seq=cmd.seq, mode=mode[0], engage_epoch=safety.engage_epoch,
         ))
         t_out = clock()
         forward.append(t_in - cmd.t_send)  # send side + Zenoh + ImpairedInlet + decode + stats
@@ -283,8 +285,8 @@ def _ping_bare(session, name: str):
 
 def _ping_stack(session, name: str):
     """(b): MasterCommands out through SiteLink, Feedback back through a SiteLink subscription."""
-    from telecath.joints import Joints
-    from telecath.messages import MasterCommand
+    from telecath.core.joints import Joints
+    from telecath.core.messages import MasterCommand
     from transport.impairment import ImpairmentProfile
     from transport.link import SiteLink
 
@@ -616,9 +618,9 @@ def analyze_control(master_summary: dict, follower_summary: dict) -> dict:
 
 def measure_inprocess_costs(n: int = 20000) -> dict:
     """CPU cost (µs) of the stack's per-message work, single thread, no Zenoh, no contention."""
-    from follower_site.safety import FollowerSafety, SafetyConfig
-    from telecath.joints import Forces, Joints
-    from telecath.messages import Feedback, MasterCommand, decoder_for, encode
+    from follower_site.safety import CommandGate, SafetyConfig
+    from telecath.core.joints import Forces, Joints
+    from telecath.core.messages import Feedback, MasterCommand, Mode, decoder_for, encode
     from transport.impairment import ImpairedInlet, ImpairmentSpec
     from transport.stats import StreamStats
 
@@ -653,9 +655,9 @@ def measure_inprocess_costs(n: int = 20000) -> dict:
         seq[0] += 1
         c = MasterCommand(session_id=sid, seq=seq[0], t_send=clock(), setpoint=zero, velocity=zero, engaged=True,
                           engage_epoch=1)
-        safety.on_command(c, clock(), zero)
+        safety.check(c, clock(), zero, Mode.ENGAGED, lambda _sid: True)
 
-    safety = FollowerSafety(SafetyConfig())
+    safety = CommandGate(SafetyConfig())
     cmd_build = per_call_us(lambda i: build_cmd(i))
     costs["validate_on_command"] = round(per_call_us(validate) - cmd_build, 3)  # minus building the command
     costs["validation_rejected"] = sum(safety.drops.values())

@@ -24,8 +24,8 @@ import time
 
 import numpy as np
 
-from telecath.joints import Joints
-from telecath.messages import TipState
+from telecath.core.joints import Joints
+from telecath.core.messages import TipState
 
 DEFAULT_TIP_RATE_HZ = 250.0
 # = sim.catheter.transmission.DEFAULT_*_PLAY (tested equal; not imported here to keep --help light)
@@ -132,7 +132,7 @@ def add_shaft_play_arguments(parser) -> None:
 
 
 def from_args(args: argparse.Namespace) -> CatheterSim | None:
-    from telecath.units import parse_positive_float
+    from telecath.core.units import parse_positive_float
 
     rate = parse_positive_float(getattr(args, "tip_rate", DEFAULT_TIP_RATE_HZ), "--tip-rate", strict=False)
     if rate == 0:
@@ -143,13 +143,13 @@ def from_args(args: argparse.Namespace) -> CatheterSim | None:
     if path is not None:
         from pathlib import Path
 
-        from telecath.errors import UserError
+        from telecath.core.errors import UserError
 
         if not Path(path).is_file():
             raise UserError(f"--tip-map: file not found: {path}")
     marker_g = parse_positive_float(getattr(args, "marker_g", "0"), "--marker-g", strict=False)
     if marker_g > 50:
-        from telecath.errors import UserError
+        from telecath.core.errors import UserError
 
         raise UserError(f"--marker-g: {marker_g:g} g would fold the 0.4 g active section; at most 50 g")
     play_t = parse_positive_float(getattr(args, "shaft_play_t", DEFAULT_SHAFT_PLAY_T_MM), "--shaft-play-t",
@@ -157,7 +157,7 @@ def from_args(args: argparse.Namespace) -> CatheterSim | None:
     play_r = parse_positive_float(getattr(args, "shaft_play_r", DEFAULT_SHAFT_PLAY_R_DEG), "--shaft-play-r",
                                   strict=False)
     if play_t > 50 or play_r > 90:
-        from telecath.errors import UserError
+        from telecath.core.errors import UserError
 
         raise UserError(f"--shaft-play-t/-r: at most 50 mm and 90 deg (a slack shaft, not a play), "
                         f"got {play_t:g} mm, {play_r:g} deg")

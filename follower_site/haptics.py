@@ -13,11 +13,18 @@ from collections.abc import Callable
 
 from follower_site.sim_device import LagFollowerDevice
 from sim.tissue import ContactEnvironment
-from telecath.coupling import (DEFAULT_PARAMS, FORCE_SI, POSITION_SI, CouplingKind, FollowerCoupling, packet_from_wire,
-                               packet_to_wire)
-from telecath.joints import Forces, Joints
-from telecath.loop import elapsed_tick
-from telecath.messages import CouplingPacket, Mode
+from telecath.core.coupling import (
+    DEFAULT_PARAMS,
+    FORCE_SI,
+    POSITION_SI,
+    CouplingKind,
+    FollowerCoupling,
+    packet_from_wire,
+    packet_to_wire,
+)
+from telecath.core.joints import Forces, Joints
+from telecath.core.loop import elapsed_tick
+from telecath.core.messages import CouplingPacket, Mode
 
 TRACE_FIELDS = ("t", "x_ref_T", "x_meas_T", "x_cmd_T", "force_T", "force_R", "force_B",
                 "w_net_T", "w_net_R", "w_net_B", "w_split_T", "w_split_R", "w_split_B", "engaged")
@@ -57,7 +64,7 @@ class FollowerHaptics:
         """servo_response: the largest fraction of its setpoint error the device's servo closes in
         one tick, or a function of the tick's length in s giving it (``LagFollowerDevice.step_fraction``);
         1 (the default) for a servo that may reach its setpoint within a tick. See
-        :func:`telecath.coupling.follower_step`."""
+        :func:`telecath.core.coupling.follower_step`."""
         self._response = servo_response if callable(servo_response) else (lambda _dt, r=servo_response: r)
         r = self._response(1.0 / rate_hz)
         if not 0.0 < r <= 1.0:

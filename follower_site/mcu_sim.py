@@ -26,8 +26,17 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from follower_site.device import SWITCHES, GripState, HomingPhase, McuReading
-from follower_site.drives import (CART_T, DRIVE_KEYS, FEEDER_R, HANDLER_B, HANDLER_R, HANDLER_T, PAPER_STROKE_MM,
-                                  FollowerDrives, gripper_step)
+from follower_site.drives import (
+    CART_T,
+    DRIVE_KEYS,
+    FEEDER_R,
+    HANDLER_B,
+    HANDLER_R,
+    HANDLER_T,
+    PAPER_STROKE_MM,
+    FollowerDrives,
+    gripper_step,
+)
 
 GRIPPERS: tuple[str, str] = ("cart", "forward")
 CART, FORWARD = 0, 1

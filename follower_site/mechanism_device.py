@@ -16,10 +16,18 @@ import msgspec
 
 from follower_site import sequencer as seq
 from follower_site.device import FollowerMcu
-from follower_site.drives import (CART_T, FEEDER_R, HANDLER_B, HANDLER_R, HANDLER_T, PAPER_STROKE_MM,
-                                  FollowerDrives, reference_speed_limits)
+from follower_site.drives import (
+    CART_T,
+    FEEDER_R,
+    HANDLER_B,
+    HANDLER_R,
+    HANDLER_T,
+    PAPER_STROKE_MM,
+    FollowerDrives,
+    reference_speed_limits,
+)
 from follower_site.mcu_sim import McuConfig, McuSim
-from telecath.joints import DOF_NAMES, Forces, JointLimits, Joints
+from telecath.core.joints import DOF_NAMES, Forces, JointLimits, Joints
 
 
 @dataclass(frozen=True)
@@ -120,6 +128,15 @@ class MechanismFollowerDevice:
     def measured_jf(self) -> Forces:
         return Forces()
 
+    def step_fraction(self, dt: float) -> float:
+        """The fraction of its setpoint error the handler closes in one tick of dt seconds.
+
+        The board's P loop at kp = 1/(4τ) around each drive's lag τ is critically damped: a double
+        pole at 1/(2τ). The slowest handler drive sets it (what the coupling may plan on)."""
+        tau = max(self.config.drives.handler_T.tau_s, self.config.drives.handler_R.tau_s,
+                  self.config.drives.handler_B.tau_s)
+        return 1.0 - math.exp(-dt / (2.0 * tau))
+
     def update(self, now: float) -> None:
         if self._offset is None:
             self._offset = self._reading.t - now
@@ -219,21 +236,13 @@ def add_arguments(parser) -> None:
 
 
 def _positive(text: str | None, flag: str) -> float | None:
-    from telecath.errors import UserError
+    from telecath.core.units import parse_positive_float
 
-    if text is None:
-        return None
-    try:
-        value = float(text)
-    except ValueError:
-        raise UserError(f"{flag}: expected a number of mm, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise UserError(f"{flag}: must be a positive number of mm, got {text!r}")
-    return value
+    return None if text is None else parse_positive_float(text, flag)
 
 
 def config_from_args(args, limits: JointLimits = JointLimits()) -> MechanismConfig:
-    from telecath.errors import UserError
+    from telecath.core.errors import UserError
 
     stroke = _positive(getattr(args, "stroke_mm", None), "--stroke-mm") or PAPER_STROKE_MM
     if stroke > 200:

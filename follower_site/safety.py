@@ -1,20 +1,21 @@
-"""The follower's safety gate and operating-state machine (pure: times are passed in).
+"""The follower's command gate: which master commands it may act on (pure: times are passed in).
 
 A master setpoint is applied only if it is finite, of this protocol version, from the
 bound master session, newer than the last one, fresh, within joint and speed limits,
 and (when engaging) close to where the follower already is. Anything else is dropped
-and counted by reason. With no valid command for ``watchdog_s`` the follower goes to
-HOLD at its current position and leaves it only on a new engage epoch from the master.
+and counted by reason. The modes these verdicts move between live in
+:mod:`follower_site.core`; the gate reports when its watchdog has expired.
 """
 
 from __future__ import annotations
 
+import enum
 from collections import Counter, deque
-from dataclasses import dataclass
 from collections.abc import Callable
+from dataclasses import dataclass
 
-from telecath.joints import DOF_NAMES, JointLimits, Joints
-from telecath.messages import PROTOCOL_VERSION, MasterCommand, Mode
+from telecath.core.joints import JointLimits, Joints
+from telecath.core.messages import PROTOCOL_VERSION, MasterCommand, Mode
 
 DROP_REASONS = (
     "version",          # another protocol version
@@ -27,6 +28,7 @@ DROP_REASONS = (
     "jump",             # engaging would jump more than max_engage_jump from the current position
     "needs_reengage",   # follower is in HOLD: only a new engage epoch may leave it
     "not_engaged",      # no master bound and the command does not engage
+    "fault",            # the follower is in FAULT: nothing is acted on until it restarts
 )
 
 
@@ -42,16 +44,12 @@ class SafetyConfig:
     min_rate_interval_s: float = 0.002  # below this t_send spacing, implied rates are not checked
 
 
-@dataclass(frozen=True)
-class Decision:
-    """What the loop must do after an event: ``apply`` setpoint, ``hold``, or ``none``."""
+class Verdict(enum.Enum):
+    """What an accepted command asks of the follower core (a dropped one yields its reason instead)."""
 
-    action: str
-    setpoint: Joints | None = None
-    reason: str | None = None
-
-
-NONE = Decision("none")
+    ENGAGE = "engage"  # a new engage (epoch, session, or from IDLE/CLUTCH): index here and apply
+    APPLY = "apply"  # servo this setpoint
+    RELEASE = "release"  # the pedal is up: stop following (ENGAGED -> CLUTCH)
 
 
 class _WindowMin:
@@ -73,65 +71,65 @@ class _WindowMin:
         return min(v for _, v in self._mins)
 
 
-class FollowerSafety:
-    """Mode machine IDLE → ENGAGED ⇄ CLUTCH, any → HOLD, HOLD → ENGAGED on a new epoch."""
+class CommandGate:
+    """The follower's acceptance rules for master commands (pure; times are passed in).
 
-    def __init__(self, config: SafetyConfig, master_alive: Callable[[str], bool] = lambda _sid: True):
+    It remembers what the rules need (the bound master, its last seq, epoch and setpoint, the
+    transit reference) and counts drops by reason; the follower core owns the mode and passes it in.
+    """
+
+    def __init__(self, config: SafetyConfig):
         self.config = config
-        self.master_alive = master_alive
-        self.mode = Mode.IDLE
         self.bound_session: str | None = None
         self.engage_epoch = 0
         self.last_seq = 0
         self.last_valid_at: float | None = None
         self.last_setpoint: Joints | None = None
         self._last_setpoint_t_send: float | None = None
-        self.hold_since: float | None = None
-        self.hold_reason: str | None = None
         self.drops: Counter[str] = Counter()
         self.accepted = 0
         self._transit_min = _WindowMin()
-        self.faults: list[str] = []
 
-    # ------------------------------------------------------------------ commands
-    def _drop(self, reason: str) -> Decision:
+    def drop(self, reason: str) -> str:
         self.drops[reason] += 1
-        return Decision("none", reason=reason)
+        return reason
 
-    def on_command(self, cmd: MasterCommand, t_recv: float, measured: Joints) -> Decision:
+    def check(self, cmd: MasterCommand, t_recv: float, measured: Joints, mode: Mode,
+              master_alive: Callable[[str], bool]) -> Verdict | str:
+        """A :class:`Verdict` for an accepted command (the gate's memory moves on), else the drop reason."""
         cfg = self.config
         if cmd.version != PROTOCOL_VERSION:
-            return self._drop("version")
+            return self.drop("version")
         if not (cmd.setpoint.is_finite() and cmd.velocity.is_finite()) or cmd.t_send != cmd.t_send:
-            return self._drop("not_finite")
+            return self.drop("not_finite")
         new_session = cmd.session_id != self.bound_session
         if new_session:
-            if self.bound_session is not None and self.master_alive(self.bound_session):
-                return self._drop("wrong_session")
+            if self.bound_session is not None and master_alive(self.bound_session):
+                return self.drop("wrong_session")
             if not cmd.engaged:
-                return self._drop("not_engaged")
+                return self.drop("not_engaged")
         elif cmd.seq <= self.last_seq:
-            return self._drop("stale_seq")
+            return self.drop("stale_seq")
         if not new_session:
             transit_min = self._transit_min.add(t_recv, t_recv - cmd.t_send)
             if (t_recv - cmd.t_send) - transit_min > cfg.max_age_s:
-                return self._drop("stale")
+                return self.drop("stale")
         if cfg.limits.position_violation(cmd.setpoint) is not None:
-            return self._drop("out_of_range")
+            return self.drop("out_of_range")
         if cfg.limits.speed_violation(cmd.velocity) is not None:
-            return self._drop("over_speed")
-
+            return self.drop("over_speed")
         engaging = cmd.engaged and (new_session or cmd.engage_epoch != self.engage_epoch
-                                    or self.mode in (Mode.IDLE, Mode.CLUTCH))
-        if self.mode == Mode.HOLD and cmd.engaged and not new_session and cmd.engage_epoch <= self.engage_epoch:
-            return self._drop("needs_reengage")
+                                    or mode in (Mode.IDLE, Mode.CLUTCH))
+        if mode == Mode.HOLD and cmd.engaged and not new_session and cmd.engage_epoch <= self.engage_epoch:
+            return self.drop("needs_reengage")
         if engaging:
             if _exceeds(cmd.setpoint - measured, cfg.max_engage_jump):
-                return self._drop("jump")
+                return self.drop("jump")
         elif cmd.engaged and self._implied_over_speed(cmd):
-            return self._drop("over_speed")
+            return self.drop("over_speed")
+        return self._accept(cmd, t_recv, new_session, engaging)
 
-        # accepted
+    def _accept(self, cmd: MasterCommand, t_recv: float, new_session: bool, engaging: bool) -> Verdict:
         if new_session:
             self.bound_session = cmd.session_id
             self._transit_min = _WindowMin()
@@ -140,17 +138,12 @@ class FollowerSafety:
         self.last_seq = cmd.seq
         self.last_valid_at = t_recv
         if not cmd.engaged:
-            if self.mode == Mode.ENGAGED:
-                self.mode = Mode.CLUTCH
-            return NONE
+            return Verdict.RELEASE
         if engaging:
-            self.mode = Mode.ENGAGED
             self.engage_epoch = cmd.engage_epoch
-            self.hold_since = None
-            self.hold_reason = None
         self.last_setpoint = cmd.setpoint
         self._last_setpoint_t_send = cmd.t_send
-        return Decision("apply", setpoint=cmd.setpoint)
+        return Verdict.ENGAGE if engaging else Verdict.APPLY
 
     def _implied_over_speed(self, cmd: MasterCommand) -> bool:
         if self.last_setpoint is None or self._last_setpoint_t_send is None:
@@ -163,23 +156,13 @@ class FollowerSafety:
         m = self.config.speed_margin
         return any(abs(d) / dt > m * vmax for d, vmax in zip(delta.as_tuple(), allowed.as_tuple()))
 
-    # ------------------------------------------------------------------ ticks
-    def on_tick(self, now: float) -> Decision:
-        """Watchdog: ENGAGED/CLUTCH with no valid command for ``watchdog_s`` -> HOLD."""
-        if self.mode in (Mode.ENGAGED, Mode.CLUTCH) and self.last_valid_at is not None:
-            if now - self.last_valid_at > self.config.watchdog_s:
-                return self.enter_hold(now, "watchdog")
-        return NONE
-
-    def enter_hold(self, now: float, reason: str) -> Decision:
-        self.mode = Mode.HOLD
-        self.hold_since = now
-        self.hold_reason = reason
-        return Decision("hold", reason=reason)
+    def watchdog_expired(self, now: float) -> bool:
+        """No valid command for longer than ``watchdog_s`` (False before the first one)."""
+        return self.last_valid_at is not None and now - self.last_valid_at > self.config.watchdog_s
 
 
 def _exceeds(delta: Joints, tolerance: Joints) -> bool:
     return any(abs(d) > tol for d, tol in zip(delta.as_tuple(), tolerance.as_tuple()))
 
 
-__all__ = ["FollowerSafety", "SafetyConfig", "Decision", "DROP_REASONS", "DOF_NAMES"]
+__all__ = ["CommandGate", "SafetyConfig", "Verdict", "DROP_REASONS"]

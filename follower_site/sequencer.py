@@ -35,7 +35,7 @@ import msgspec
 
 from follower_site.device import SWITCHES, GripState, McuReading
 from follower_site.drives import CART_T, FEEDER_R, HANDLER_B, HANDLER_R, HANDLER_T, PAPER_STROKE_MM
-from telecath.joints import JointLimits, Joints
+from telecath.core.joints import JointLimits, Joints
 
 CART, FORWARD = 0, 1
 _replace = msgspec.structs.replace

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from telecath.joints import Forces, JointLimits, Joints
+from telecath.core.joints import Forces, JointLimits, Joints
 
 
 class LagFollowerDevice:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Protocol, runtime_checkable
 
-from telecath.joints import Forces, Joints
+from telecath.core.joints import Forces, Joints
 
 
 @runtime_checkable

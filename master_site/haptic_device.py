@@ -16,8 +16,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from telecath.coupling import FORCE_SI, POSITION_SI
-from telecath.joints import Forces, Joints
+from telecath.core.coupling import FORCE_SI, POSITION_SI
+from telecath.core.joints import Forces, Joints
 
 PULLEY_RADIUS_M = 0.006  # capstan of the translation cord (assumed)
 MAXON_A32_STALL_NM = 0.153

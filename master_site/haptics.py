@@ -1,12 +1,18 @@
 """The master's side of the haptic loop: the master port of the bilateral coupling in interface
 units, shared by :class:`master_site.site.MasterSite` and the lockstep simulation
-(:mod:`sim.contact_loop`)."""
+(:mod:`telecath.experiments.lockstep`)."""
 
 from __future__ import annotations
 
-from telecath.coupling import DEFAULT_PARAMS, FORCE_SI, POSITION_SI, MasterCoupling, packet_from_wire
-from telecath.joints import Forces, Joints
-from telecath.messages import CouplingPacket
+from typing import TYPE_CHECKING
+
+from telecath.core.coupling import DEFAULT_PARAMS, FORCE_SI, POSITION_SI, MasterCoupling, packet_from_wire
+from telecath.core.joints import Forces, Joints
+from telecath.core.messages import CouplingPacket
+
+if TYPE_CHECKING:  # annotations only: the core imports this module
+    from master_site.core import MasterCore
+    from master_site.device import MasterDevice
 
 
 class MasterHaptics:
@@ -36,3 +42,23 @@ class MasterHaptics:
         f_fb = None if fb_force is None else [a * b for a, b in zip(fb_force.as_tuple(), FORCE_SI)]
         f = self.coupling.step(v, f_fb, incoming, dt, rtt_s=rtt_s)
         return Forces(*(0.0 if clutched[i] else f[i] * scale[i] / FORCE_SI[i] for i in range(3)))
+
+
+MASTER_TRACE_FIELDS = ("t", "handle_T", "handle_true_T", "setpoint_T", "render_T", "render_R", "render_B",
+                       "w_net_T", "w_net_R", "w_net_B", "w_split_T", "w_split_R", "w_split_B", "engaged")
+
+
+def master_trace_row(now: float, handle_T: float, handle_true_T: float, setpoint_T: float, force: Forces,
+                     states, engaged: bool) -> tuple:
+    """One row of :data:`MASTER_TRACE_FIELDS` (mm, N/mN·m, J); ``states``: the coupling's port states."""
+    return (now, handle_T, handle_true_T, setpoint_T, *force.as_tuple(), *(s.observed_net for s in states),
+            *(s.observed_split for s in states), 1.0 if engaged else 0.0)
+
+def trace_row(now: float, device: MasterDevice, core: MasterCore) -> tuple:
+    """One row of :data:`MASTER_TRACE_FIELDS` after a tick: the handle (measured and, for a simulated
+    device, true), the setpoint, the rendered force and the coupling's port states."""
+    handle = device.measured_js().T_mm
+    true = device.true_js().T_mm if hasattr(device, "true_js") else handle
+    return master_trace_row(now, handle, true, core.setpoint.T_mm, getattr(device, "last_force", Forces()),
+                            core.coupling.states, core.sending)
+

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
-from telecath.joints import JointLimits, Joints
+from telecath.core.joints import JointLimits, Joints
 
 PEDAL_DOFS_DEFAULT: tuple[bool, bool, bool] = (True, True, False)  # T and R clutch, the knob does not
 FOLLOWER_SPEED = JointLimits().max_speed.scaled(Joints(0.95, 0.95, 0.95))  # a rate limit the follower accepts

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from telecath.joints import Forces, Joints
 from sim.scripted import ScriptedMotion
+from telecath.core.joints import Forces, Joints
 
 
 class ScriptedMasterDevice:

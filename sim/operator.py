@@ -12,8 +12,8 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from telecath.coupling import POSITION_SI
-from telecath.joints import Joints
+from telecath.core.coupling import POSITION_SI
+from telecath.core.joints import Joints
 
 Trajectory = Callable[[float], tuple[Joints, Joints]]
 

@@ -12,7 +12,7 @@ segment's duration is the shortest one whose peak joint speed stays at ``speed_f
 of the follower's speed limit per DOF (read at run time from the limits passed in), or the
 ``duration_s`` written in the file, which must not be faster.
 
-File format (``telecath/data/scenarios/*.toml``, see docs/experiments.md)::
+File format (``sim/data/scenarios/*.toml``, see docs/experiments.md)::
 
     name = "circular"
     description = "..."
@@ -47,8 +47,8 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
-from telecath.errors import UserError
-from telecath.joints import JointLimits, Joints
+from telecath.core.errors import UserError
+from telecath.core.joints import JointLimits, Joints
 
 KINDS = ("path", "approach")
 SECTIONS = ("setup", "cycle", "teardown")
@@ -205,7 +205,7 @@ def parse_scenario(text: str, source: str = "<scenario>") -> Scenario:
 
 
 def builtin_names() -> list[str]:
-    folder = resources.files("telecath").joinpath("data", "scenarios")
+    folder = resources.files("sim").joinpath("data", "scenarios")
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
 
 
@@ -216,7 +216,7 @@ def load_scenario(name_or_path: str) -> Scenario:
         if not path.is_file():
             raise ScenarioError(f"{name_or_path}: scenario file not found")
         return parse_scenario(path.read_text(encoding="utf-8"), str(path))
-    resource = resources.files("telecath").joinpath("data", "scenarios", f"{name_or_path}.toml")
+    resource = resources.files("sim").joinpath("data", "scenarios", f"{name_or_path}.toml")
     if not resource.is_file():
         raise ScenarioError(f"--scenario: unknown scenario {name_or_path!r} (built in: {', '.join(builtin_names())}; "
                             "or give a FILE.toml)")

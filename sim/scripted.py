@@ -12,8 +12,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from sim.operator import _smooth as _ramp  # a -> b with a raised cosine over [t0, t1]
-from telecath.errors import UserError
-from telecath.joints import Joints
+from telecath.core.errors import UserError
+from telecath.core.joints import Joints
 
 
 @dataclass(frozen=True)
@@ -98,7 +98,7 @@ def scenario_motion(name_or_path: str, limits=None, repeat: int | None = None) -
     """A scenario (``sim/scenario.py``: built-in name or TOML file) as a scripted motion, timed
     against the follower's speed limits ``limits`` (default: ``JointLimits()``)."""
     from sim.scenario import ScenarioMotion, load_scenario
-    from telecath.joints import JointLimits
+    from telecath.core.joints import JointLimits
 
     scenario = load_scenario(name_or_path)
     if repeat is not None:

@@ -31,8 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from sim.catheter.kinematics import CatheterKinematics
-from sim.catheter.runtime import (DEFAULT_MAP_MAX_TIP_DEG, DEFAULT_MAP_ROLL_STEP_DEG, DEFAULT_MAP_TIP_STEP_DEG,
-                                  TipMap)
+from sim.catheter.runtime import DEFAULT_MAP_MAX_TIP_DEG, DEFAULT_MAP_ROLL_STEP_DEG, DEFAULT_MAP_TIP_STEP_DEG, TipMap
 
 DEFAULT_MAP_FILE = "tip_map_default.npz"
 SHIPPED_MARKER_G = (2.0,)  # marker masses with a shipped map (the paper's marker weighed 2 g)

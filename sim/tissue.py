@@ -12,10 +12,25 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from telecath.joints import Forces, Joints
+from telecath.core.joints import Forces, Joints
+from telecath.core.units import parse_float
 
 WALL_STIFFNESS_RANGE_N_PER_M = (100.0, 2000.0)
+# Where a contact experiment may put the wall (mm from the start, master and follower alike at
+# scale 1): room for the approach before it and the push past it on the master's 50 mm rail.
+WALL_POSITION_RANGE_MM = (5.0, 40.0)
 KNOB_RADIUS_M = 0.004  # tendon pulley radius inside the catheter handle (assumed; not in the paper)
+
+
+
+def parse_wall_stiffness(text: str) -> float:
+    """``--wall-stiffness`` in N/m, within :data:`WALL_STIFFNESS_RANGE_N_PER_M`."""
+    return parse_float(text, "--wall-stiffness", *WALL_STIFFNESS_RANGE_N_PER_M, unit="N/m")
+
+
+def parse_wall_position(text: str, flag: str) -> float:
+    """A contact wall's distance from the start (mm), within :data:`WALL_POSITION_RANGE_MM`."""
+    return parse_float(text, flag, *WALL_POSITION_RANGE_MM, unit="mm")
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import threading
 
-from telecath.messages import Heartbeat
+from telecath.core.messages import Heartbeat
 from transport.stats import RttWindow
 
 

@@ -22,8 +22,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from telecath.errors import UserError
-from telecath.units import parse_duration, parse_fraction, parse_positive_float
+from telecath.core.errors import UserError
+from telecath.core.units import parse_duration, parse_fraction, parse_positive_float
 
 DIRECTIONS = ("master_to_follower", "follower_to_master")
 _DIRECTION_ALIASES = {

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import msgspec
 import zenoh
 
-from telecath import keys
-from telecath.messages import decoder_for, encode
+from telecath.core import keys
+from telecath.core.messages import decoder_for, encode
 from transport.impairment import DelayLine, ImpairedInlet, ImpairmentProfile
 from transport.stats import StreamStats
 
@@ -43,6 +43,7 @@ STREAM_QOS: dict[str, StreamQoS] = {
     "heartbeat": CONTROL,
     "state": EVENTS,
     "tip": EVENTS,
+    "event": EVENTS,
 }
 
 

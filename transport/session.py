@@ -15,7 +15,7 @@ from pathlib import Path
 
 import zenoh
 
-from telecath.errors import UserError
+from telecath.core.errors import UserError
 
 MODES = ("peer", "client", "router")
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/.+$")
@@ -133,7 +133,7 @@ def add_transport_arguments(parser: argparse.ArgumentParser, default_mode: str =
 
 
 def transport_from_args(args: argparse.Namespace) -> TransportConfig:
-    from telecath.units import parse_duration
+    from telecath.core.units import parse_duration
 
     return TransportConfig(
         mode=args.mode,

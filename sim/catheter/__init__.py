@@ -31,9 +31,9 @@ from sim.catheter.knob import (
     KnobSweep,
     fit_knob_params,
     knob_for_tip_angle,
+    knob_params_from_mapping,
     knob_step,
     knob_sweep,
-    knob_params_from_mapping,
     loading_curve,
 )
 from sim.catheter.params import (

@@ -1,10 +1,10 @@
 """``telecath experiment paths``: the paper's approaching and path-tracking tests, over the real system.
 
-Per scenario (``telecath/data/scenarios/*.toml``) this starts a follower site (which hosts the
+Per scenario (``sim/data/scenarios/*.toml``) this starts a follower site (which hosts the
 catheter model and publishes its tip at 250 Hz) and a master site that plays the scenario
 (``telecath master --scenario``) through Zenoh, with the impairment flags applied to both.
 This process only observes: it records every stream to ``<out>/runs/<scenario>/recording.mcap``
-(:class:`telecath.recording.SessionRecorder`), samples the tip stream with the simulated
+(:class:`telecath.observe.recording.SessionRecorder`), samples the tip stream with the simulated
 motion capture (:mod:`sim.mocap`) and logs the master's commands (seq, send time, setpoint).
 Afterwards it pairs every capture frame with the desired pose (ideal kinematics) and reports
 the errors (:mod:`telecath.experiments.metrics`, :mod:`telecath.experiments.report`).
@@ -32,11 +32,19 @@ from pathlib import Path
 import numpy as np
 
 from follower_site.catheter_sim import DEFAULT_SHAFT_PLAY_R_DEG, DEFAULT_SHAFT_PLAY_T_MM, add_shaft_play_arguments
-from telecath.cli_common import (IMPAIRMENT_FLAGS, add_impairment_arguments, add_session_argument, impairment_argv,
-                                 profile_from_args, rate_from_args, session_from_args, stderr_progress)
-from telecath.errors import UserError
+from telecath.core.errors import UserError
+from telecath.core.units import parse_duration
 from telecath.experiments import metrics
-from telecath.units import parse_duration
+from transport.flags import (
+    IMPAIRMENT_FLAGS,
+    add_impairment_arguments,
+    add_session_argument,
+    impairment_argv,
+    profile_from_args,
+    rate_from_args,
+    session_from_args,
+    stderr_progress,
+)
 
 READY_TIMEOUT_S = 30.0
 DEFAULT_SCENARIOS = ("approaching", "circular", "infinity", "spiral")
@@ -157,7 +165,7 @@ class _CommandLog:
     """The master's commands as this process receives them (unimpaired): callback-safe append."""
 
     def __init__(self):
-        from telecath.messages import decoder_for
+        from telecath.core.messages import decoder_for
 
         self._decoder = decoder_for("command")
         self.rows: list[tuple] = []
@@ -177,7 +185,7 @@ class _CommandLog:
 
 class _TipLog:
     def __init__(self, mocap):
-        from telecath.messages import decoder_for
+        from telecath.core.messages import decoder_for
 
         self._decoder = decoder_for("tip")
         self.mocap = mocap
@@ -196,7 +204,7 @@ class _TipLog:
 
 def follower_speed_limits(device: str):
     """The follower's speed limits as its safety gate will enforce them (read at run time)."""
-    from telecath.joints import JointLimits
+    from telecath.core.joints import JointLimits
 
     limits = JointLimits()
     if device == "mechanism":
@@ -214,9 +222,9 @@ def run_scenario(args: argparse.Namespace, scenario, run_dir: Path, limits, on_p
     """Start the sites, play ``scenario`` and collect the data (see the module docstring)."""
     from sim.mocap import MocapConfig, MotionCapture
     from sim.scenario import ScenarioMotion
-    from telecath import keys
-    from telecath.recording import SessionRecorder
-    from telecath.site_procs import SiteChild
+    from telecath.core import keys
+    from telecath.experiments.supervisor import SiteChild
+    from telecath.observe.recording import SessionRecorder
     from transport.ports import free_tcp_port
     from transport.session import TransportConfig, open_session
 
@@ -453,7 +461,7 @@ def run(args: argparse.Namespace) -> int:
     profile_from_args(args)  # validates the impairment flags before anything starts
     if parse_duration(args.watchdog, "--watchdog") <= 0:
         raise UserError("--watchdog: must be > 0")
-    from telecath.units import parse_positive_float
+    from telecath.core.units import parse_positive_float
 
     shaft_play = {"translation_mm": parse_positive_float(getattr(args, "shaft_play_t", DEFAULT_SHAFT_PLAY_T_MM),
                                                          "--shaft-play-t", strict=False),

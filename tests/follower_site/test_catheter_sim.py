@@ -13,9 +13,9 @@ from sim import tip_map_data
 from sim.catheter.kinematics import CatheterKinematics, pose_from_rod, rod_solution
 from sim.catheter.knob import knob_step
 from sim.catheter.runtime import TipMap
-from telecath.errors import UserError
-from telecath.joints import Joints
-from telecath.messages import STREAM_TYPES, TipState, decoder_for, encode
+from telecath.core.errors import UserError
+from telecath.core.joints import Joints
+from telecath.core.messages import STREAM_TYPES, TipState, decoder_for, encode
 
 
 @pytest.fixture(scope="module")

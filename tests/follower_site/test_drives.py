@@ -3,10 +3,20 @@ import math
 import numpy as np
 import pytest
 
-from follower_site.drives import (CART_MM_PER_REV, PAPER_STROKE_MM, TABLE_CART_MM_PER_REV, Drive, FollowerDrives,
-                                  GripperSpec, gripper_step, n20, reference_speed_limits, stepper_drive)
+from follower_site.drives import (
+    CART_MM_PER_REV,
+    PAPER_STROKE_MM,
+    TABLE_CART_MM_PER_REV,
+    Drive,
+    FollowerDrives,
+    GripperSpec,
+    gripper_step,
+    n20,
+    reference_speed_limits,
+    stepper_drive,
+)
 from follower_site.mechanism_device import MechanismConfig
-from telecath.joints import JointLimits
+from telecath.core.joints import JointLimits
 
 
 def test_shaft_resolutions_match_the_papers_motor_table():

@@ -6,8 +6,8 @@ import pytest
 
 from follower_site.haptics import ContactFollowerDevice, FollowerHaptics
 from sim.tissue import ContactEnvironment, TissueWall
-from telecath.joints import Forces, Joints
-from telecath.messages import Mode
+from telecath.core.joints import Forces, Joints
+from telecath.core.messages import Mode
 
 
 def test_servo_response_must_be_a_fraction():

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from follower_site.device import FollowerMcu, GripState, HomingPhase
 from follower_site.drives import CART_T, DRIVE_KEYS, FEEDER_R, HANDLER_R, HANDLER_T, FollowerDrives

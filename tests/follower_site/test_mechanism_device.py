@@ -5,10 +5,10 @@ import pytest
 
 from follower_site import sequencer as seq
 from follower_site.device import FollowerDevice, GripState, MechanismReporting
-from follower_site.mechanism_device import SIM_START, MechanismConfig, MechanismFollowerDevice
 from follower_site.mcu_sim import McuSim
-from telecath.joints import Joints
-from telecath.messages import FollowerState, Mode, decoder_for, encode
+from follower_site.mechanism_device import SIM_START, MechanismConfig, MechanismFollowerDevice
+from telecath.core.joints import Joints
+from telecath.core.messages import FollowerState, Mode, decoder_for, encode
 
 
 def device(stroke_mm: float = 20.0) -> MechanismFollowerDevice:

@@ -2,13 +2,14 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from follower_site import sequencer as seq
 from follower_site.drives import CART_T, HANDLER_B, HANDLER_R, HANDLER_T, INSERTION_LENGTH_MM, PAPER_STROKE_MM
-from follower_site.mechanism_device import SIM_START, MechanismConfig, MechanismFollowerDevice
 from follower_site.mcu_sim import McuSim
-from telecath.joints import Joints
+from follower_site.mechanism_device import SIM_START, MechanismConfig, MechanismFollowerDevice
+from telecath.core.joints import Joints
 
 # Stated limits (docs/follower.md): the sequencer's fault tolerances, which fault-free runs stay under.
 MAX_STRAIN_MM = seq.SequencerConfig().max_strain_mm  # buckling proxy: 0.3 mm

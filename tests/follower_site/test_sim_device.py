@@ -2,7 +2,7 @@ import pytest
 
 from follower_site.device import FollowerDevice
 from follower_site.sim_device import LagFollowerDevice
-from telecath.joints import JointLimits, Joints
+from telecath.core.joints import JointLimits, Joints
 
 
 def test_implements_the_protocol():

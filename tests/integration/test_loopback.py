@@ -9,8 +9,8 @@ import time
 import msgspec
 import pytest
 
-from telecath.joints import Joints
-from telecath.messages import Heartbeat, MasterCommand, encode
+from telecath.core.joints import Joints
+from telecath.core.messages import Heartbeat, MasterCommand, encode
 from tests.conftest import SiteProcess, last_json_line, run_cli
 from transport.session import TransportConfig, open_session
 
@@ -191,7 +191,7 @@ def test_demo_with_live_view_renders_and_exits_cleanly():
 
 def test_one_wildcard_status_query_answers_for_both_sites(endpoint):
     """Each site replies on its own status key, so a wildcard query keeps both replies."""
-    from telecath.observer import Observer
+    from telecath.observe.observer import Observer
 
     follower = SiteProcess("follower", "--session", "both", "--listen", endpoint)
     master = None

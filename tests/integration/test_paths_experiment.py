@@ -11,8 +11,8 @@ import math
 
 import pytest
 
-from telecath.messages import decoder_for
-from telecath.recording import read_recording
+from telecath.core.messages import decoder_for
+from telecath.observe.recording import read_recording
 from tests.conftest import last_json_line, run_cli
 
 pytestmark = pytest.mark.integration

@@ -18,9 +18,9 @@ import pytest
 from mcap.exceptions import EndOfFile
 from mcap.reader import NonSeekingReader, make_reader
 
-from telecath.errors import UserError
-from telecath.messages import decoder_for
-from telecath.recording import KIND_LIVELINESS, KIND_SAMPLE, KIND_STATUS, read_recording, retarget_key
+from telecath.core.errors import UserError
+from telecath.core.messages import decoder_for
+from telecath.observe.recording import KIND_LIVELINESS, KIND_SAMPLE, KIND_STATUS, read_recording, retarget_key
 from tests.conftest import REPO, SiteProcess, last_json_line, run_cli
 from tests.telecath.test_recording import SampleCollector
 from tests.telecath.test_recording import wait_until as _wait_until

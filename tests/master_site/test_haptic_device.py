@@ -7,7 +7,7 @@ import pytest
 from master_site.device import MasterDevice
 from master_site.haptic_device import MASTER_AXES, TRANSLATION, AxisParams, HapticMasterDevice, axis_step
 from sim.operator import HandImpedance, ImpedanceOperator
-from telecath.joints import Forces, Joints
+from telecath.core.joints import Forces, Joints
 
 NO_HAND = (HandImpedance(0, 0, 0),) * 3
 

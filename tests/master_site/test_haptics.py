@@ -3,8 +3,8 @@
 import pytest
 
 from master_site.haptics import MasterHaptics
-from telecath.coupling import packet_to_wire, PortPacket, CouplingKind
-from telecath.joints import Forces, Joints
+from telecath.core.coupling import CouplingKind, PortPacket, packet_to_wire
+from telecath.core.joints import Forces, Joints
 
 DT = 1e-3
 

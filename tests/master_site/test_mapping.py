@@ -3,7 +3,7 @@
 import pytest
 
 from master_site import mapping
-from telecath.joints import Joints
+from telecath.core.joints import Joints
 
 DT = 1e-3
 

@@ -1,8 +1,8 @@
 """Characterization: the paper's table, units of identification, data validation."""
 
-import pytest
-
 from importlib import resources
+
+import pytest
 
 from sim.catheter.characterization import (
     PAPER_K_POINT_N_PER_M,

@@ -1,11 +1,11 @@
-"""The contact experiment's acceptance cases in lockstep (sim.contact_loop): deterministic and
+"""The contact experiment's acceptance cases in lockstep (telecath.experiments.lockstep): deterministic and
 about two seconds a run, so every coupling and impairment case runs in CI. The two-process
 experiment is checked by tests/integration/test_contact_experiment.py."""
 
 import pytest
 
-from sim.contact_loop import ContactRun, simulate_contact
-from telecath.experiment import analyze_traces
+from telecath.experiments.contact import analyze_traces
+from telecath.experiments.lockstep import ContactRun, simulate_contact
 from transport.impairment import ImpairmentSpec
 
 DELAY_100 = ImpairmentSpec(delay_s=0.1, jitter_s=0.002)  # 2 ms of jitter stands in for OS scheduling

@@ -5,7 +5,7 @@ import math
 import pytest
 
 from sim.operator import ContactScript, HandImpedance, ImpedanceOperator
-from telecath.joints import Joints
+from telecath.core.joints import Joints
 
 
 def test_hand_force_is_spring_and_damper_towards_the_target_in_si():

@@ -3,7 +3,7 @@
 import pytest
 
 from sim.tissue import ContactEnvironment, InsertionFriction, KnobLoad, TissueWall
-from telecath.joints import Joints
+from telecath.core.joints import Joints
 
 
 def test_wall_pushes_back_proportionally_and_never_pulls():

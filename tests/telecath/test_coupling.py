@@ -8,8 +8,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from telecath.coupling import (DEFAULT_PARAMS, CouplingKind, DofParams, PortPacket, PortState, follower_step,
-                               master_step, tank_size)
+from telecath.core.coupling import (
+    DEFAULT_PARAMS,
+    CouplingKind,
+    DofParams,
+    PortPacket,
+    PortState,
+    follower_step,
+    master_step,
+    tank_size,
+)
 
 DT = 1e-3
 P = DEFAULT_PARAMS[0]

@@ -3,8 +3,8 @@
 import pytest
 from rich.console import Console
 
-from telecath.dashboard import DashboardModel, DashboardRunner, render, sparkline
-from telecath.errors import UserError
+from telecath.core.errors import UserError
+from telecath.observe.dashboard import DashboardModel, DashboardRunner, render, sparkline
 
 FOLLOWER = {
     "site": "follower", "mode": "ENGAGED", "measured": {"T_mm": 12.5, "R_deg": 30.0, "B_deg": -4.0},

@@ -11,13 +11,19 @@ import pytest
 
 from sim.catheter.kinematics import CatheterKinematics
 from sim.mocap import MocapFrames
-from sim.scenario import (ScenarioError, ScenarioMotion, builtin_names, load_scenario, minimum_duration,
-                          parse_scenario)
-from telecath.errors import UserError
+from sim.scenario import ScenarioError, ScenarioMotion, builtin_names, load_scenario, minimum_duration, parse_scenario
+from telecath.core.errors import UserError
+from telecath.core.joints import JointLimits, Joints
 from telecath.experiments import metrics, report
-from telecath.experiments.paths import (RunData, _scenario_toml, analyze_run, cell_args, ideal_positions,
-                                        parse_sweep, sweep_cells)
-from telecath.joints import JointLimits, Joints
+from telecath.experiments.paths import (
+    RunData,
+    _scenario_toml,
+    analyze_run,
+    cell_args,
+    ideal_positions,
+    parse_sweep,
+    sweep_cells,
+)
 
 TINY = """
 name = "tiny"

@@ -1,6 +1,6 @@
 import pytest
 
-from telecath.loop import LoopTimer
+from telecath.core.loop import LoopTimer
 
 
 class FakeClock:
@@ -56,7 +56,7 @@ def test_rate_must_be_positive():
 
 
 def test_run_fixed_rate_ticks_and_runs_side_tasks_at_their_rates():
-    from telecath.loop import Periodic, StopFlag, run_fixed_rate
+    from telecath.core.loop import Periodic, StopFlag, run_fixed_rate
 
     clock = FakeClock()
     timer = LoopTimer(1000, clock=clock, sleep=clock.sleep)
@@ -72,7 +72,7 @@ def test_run_fixed_rate_ticks_and_runs_side_tasks_at_their_rates():
 
 
 def test_elapsed_tick_is_the_time_since_the_last_tick_within_bounds():
-    from telecath.loop import MAX_TICK_S, elapsed_tick
+    from telecath.core.loop import MAX_TICK_S, elapsed_tick
 
     assert elapsed_tick(None, 5.0, 0.001) == 0.001  # the first tick: one period
     assert elapsed_tick(5.0, 5.004, 0.001) == pytest.approx(0.004)  # after an overrun: the real gap

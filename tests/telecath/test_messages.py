@@ -3,9 +3,20 @@ import math
 import msgspec
 import pytest
 
-from telecath.joints import Forces, Joints
-from telecath.messages import (PROTOCOL_VERSION, STREAM_TYPES, Feedback, FollowerState, Heartbeat, MasterCommand,
-                               Mode, TipState, decoder_for, encode)
+from telecath.core.joints import Forces, Joints
+from telecath.core.messages import (
+    PROTOCOL_VERSION,
+    STREAM_TYPES,
+    Feedback,
+    FollowerState,
+    Heartbeat,
+    MasterCommand,
+    Mode,
+    TipState,
+    Transition,
+    decoder_for,
+    encode,
+)
 
 
 def test_every_stream_round_trips():
@@ -20,6 +31,8 @@ def test_every_stream_round_trips():
                                echo_hold_s=0.001),
         "tip": TipState(session_id="ab", seq=5, t_send=5.0, position_cm=(24.5, -3.6, 38.8), direction=(0.0, 1.0, 0.0),
                         tip_angle_deg=12.5, measured=Joints(1, 2, 3), command_seq=4),
+        "event": Transition(site="follower", seq=2, t=6.0, from_mode="ENGAGED", to_mode="HOLD", reason="watchdog",
+                            engage_epoch=3, session_id="ab"),
     }
     assert set(samples) == set(STREAM_TYPES)
     for stream, message in samples.items():

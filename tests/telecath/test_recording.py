@@ -13,12 +13,29 @@ from mcap.exceptions import EndOfFile
 from mcap.reader import NonSeekingReader, make_reader
 
 from telecath.cli import main
-from telecath.errors import UserError
-from telecath.joints import Forces, Joints
-from telecath.messages import STREAM_TYPES, Feedback, FollowerState, Heartbeat, MasterCommand, Mode, TipState, encode
-from telecath.recording import (
-    KIND_LIVELINESS, KIND_SAMPLE, KIND_STATUS, SessionRecorder, publish_recording, read_recording, repair,
-    retarget_key, summarize,
+from telecath.core.errors import UserError
+from telecath.core.joints import Forces, Joints
+from telecath.core.messages import (
+    STREAM_TYPES,
+    Feedback,
+    FollowerState,
+    Heartbeat,
+    MasterCommand,
+    Mode,
+    TipState,
+    Transition,
+    encode,
+)
+from telecath.observe.recording import (
+    KIND_LIVELINESS,
+    KIND_SAMPLE,
+    KIND_STATUS,
+    SessionRecorder,
+    publish_recording,
+    read_recording,
+    repair,
+    retarget_key,
+    summarize,
 )
 
 SESSION = "rec1"
@@ -63,6 +80,8 @@ def sample_messages(n: int) -> list[tuple[str, bytes]]:
             (f"telecath/{SESSION}/follower/tip", encode(TipState(
                 session_id="a" * 16, seq=i, t_send=i * 1e-3, position_cm=(24.5, -3.6, 38.8 + i * 1e-3),
                 direction=(1.0, 0.0, 0.0), measured=Joints(i * 0.1, 2.0, -3.0), command_seq=i))),
+            (f"telecath/{SESSION}/follower/event", encode(Transition(
+                site="follower", seq=i, t=i * 1e-3, from_mode="ENGAGED", to_mode="HOLD", reason="watchdog"))),
         ]
     return out
 

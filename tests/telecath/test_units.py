@@ -1,7 +1,7 @@
 import pytest
 
-from telecath.errors import UserError
-from telecath.units import parse_duration, parse_fraction
+from telecath.core.errors import UserError
+from telecath.core.units import parse_duration, parse_fraction
 
 
 @pytest.mark.parametrize("text, seconds", [("50ms", 0.05), ("0.2s", 0.2), ("250us", 250e-6), ("2", 2.0),

@@ -4,9 +4,16 @@ import time
 
 import pytest
 
-from telecath.errors import UserError
-from transport.impairment import (DelayLine, ImpairedInlet, ImpairmentModel, ImpairmentProfile, ImpairmentSpec,
-                                  load_profile, profile_from_flags)
+from telecath.core.errors import UserError
+from transport.impairment import (
+    DelayLine,
+    ImpairedInlet,
+    ImpairmentModel,
+    ImpairmentProfile,
+    ImpairmentSpec,
+    load_profile,
+    profile_from_flags,
+)
 
 
 def _run(spec: ImpairmentSpec, n: int = 20000, seed: int = 7, period: float = 0.001):

@@ -5,9 +5,9 @@ import time
 
 import pytest
 
-from telecath.errors import UserError
-from telecath.joints import Joints
-from telecath.messages import MasterCommand
+from telecath.core.errors import UserError
+from telecath.core.joints import Joints
+from telecath.core.messages import MasterCommand
 from transport.impairment import profile_from_flags
 from transport.link import SiteLink
 from transport.session import TransportConfig, open_session

@@ -1,6 +1,6 @@
 import pytest
 
-from telecath.messages import Heartbeat
+from telecath.core.messages import Heartbeat
 from transport.heartbeat import HeartbeatExchange
 from transport.stats import RttWindow, StreamStats
 

@@ -32,15 +32,15 @@ from pathlib import Path
 import msgspec
 import zenoh
 
-from telecath import keys
-from telecath.errors import UserError
-from telecath.messages import STREAM_TYPES, decoder_for
+from telecath.core import keys
+from telecath.core.errors import UserError
+from telecath.core.messages import STREAM_TYPES, decoder_for
 
 KIND_SAMPLE = "sample"  # a publication on a stream key
 KIND_STATUS = "status"  # a status queryable's reply (JSON)
 KIND_LIVELINESS = "liveliness"  # a liveliness token appearing or disappearing (JSON)
 
-RECORDING_METADATA = "telecath.recording"
+RECORDING_METADATA = "telecath.observe.recording"
 PROFILE = "telecath"
 DEFAULT_FLUSH_INTERVAL_S = 0.5
 DEFAULT_STATUS_INTERVAL_S = 1.0
@@ -334,7 +334,7 @@ def _telecath_version() -> str:
 
 
 def _protocol_version() -> int:
-    from telecath.messages import PROTOCOL_VERSION
+    from telecath.core.messages import PROTOCOL_VERSION
 
     return PROTOCOL_VERSION
 

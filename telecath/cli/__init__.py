@@ -12,19 +12,19 @@ import importlib
 import inspect
 import sys
 
-from telecath.errors import UserError
+from telecath.core.errors import UserError
 
 # name -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("telecath.demo", "run both sites simulated on this machine over Zenoh on 127.0.0.1"),
-    "master": ("telecath.site_cmd", "run the master site alone (two-machine use)"),
-    "follower": ("telecath.site_cmd", "run the follower site alone (two-machine use)"),
-    "router": ("telecath.router_cmd", "run a Zenoh router for two-machine deployments"),
-    "dashboard": ("telecath.dashboard", "watch a session live, read-only, from any machine on the Zenoh network"),
-    "experiment": ("telecath.experiment", "haptic experiments over Zenoh with both sites simulated (contact)"),
-    "characterize": ("telecath.characterize", "identify catheter stiffness from loading data and simulate it"),
-    "record": ("telecath.record_cmd", "record every stream of a session to an MCAP file, read-only"),
-    "replay": ("telecath.replay_cmd", "summarize, re-publish or repair an MCAP recording"),
+    "demo": ("telecath.cli.demo", "run both sites simulated on this machine over Zenoh on 127.0.0.1"),
+    "master": ("telecath.cli.site", "run the master site alone (two-machine use)"),
+    "follower": ("telecath.cli.site", "run the follower site alone (two-machine use)"),
+    "router": ("telecath.cli.router", "run a Zenoh router for two-machine deployments"),
+    "dashboard": ("telecath.cli.dashboard", "watch a session live, read-only, from any machine on the Zenoh network"),
+    "experiment": ("telecath.cli.experiment", "haptic experiments over Zenoh with both sites simulated (contact)"),
+    "characterize": ("telecath.cli.characterize", "identify catheter stiffness from loading data and simulate it"),
+    "record": ("telecath.cli.record", "record every stream of a session to an MCAP file, read-only"),
+    "replay": ("telecath.cli.replay", "summarize, re-publish or repair an MCAP recording"),
 }
 
 
@@ -83,6 +83,3 @@ def main(argv: list[str] | None = None) -> int:
         print("telecath: interrupted", file=sys.stderr)
         return 130
 
-
-if __name__ == "__main__":
-    sys.exit(main())

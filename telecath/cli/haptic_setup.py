@@ -10,8 +10,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-from telecath.coupling import COUPLING_KINDS
-from telecath.errors import UserError
+from sim.tissue import parse_wall_position, parse_wall_stiffness
+from telecath.core.coupling import COUPLING_KINDS
 
 HAND_SCRIPTS = ("contact",)
 
@@ -35,59 +35,41 @@ def add_site_arguments(parser: argparse.ArgumentParser, name: str) -> None:
         g.add_argument("--wall-position", default="10", metavar="MM", help="the wall's follower T (default 10 mm)")
 
 
-def _float(text: str, flag: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise UserError(f"{flag}: expected a number, got {text!r}") from None
-    if value != value or value in (float("inf"), float("-inf")):
-        raise UserError(f"{flag}: must be finite, got {text!r}")
-    return value
-
-
-def wall_stiffness(text: str) -> float:
-    from sim.tissue import WALL_STIFFNESS_RANGE_N_PER_M
-
-    value = _float(text, "--wall-stiffness")
-    lo, hi = WALL_STIFFNESS_RANGE_N_PER_M
-    if not lo <= value <= hi:
-        raise UserError(f"--wall-stiffness: must be within {lo:g} to {hi:g} N/m, got {value:g}")
-    return value
-
-
 def master_parts(args: argparse.Namespace, config, device):
     """(config, device) with the coupling, trace and simulated hand applied."""
-    config = dataclasses.replace(config, coupling=args.coupling, record_trace=bool(args.trace),
-                                 rate_limit=args.rate_limit or args.hand is not None)
+    core = dataclasses.replace(config.core, coupling=args.coupling, rate_limit=args.rate_limit or args.hand is not None)
+    config = dataclasses.replace(config, core=core, record_trace=bool(args.trace))
     if args.hand == "contact":
         from master_site.haptic_device import HapticMasterDevice
         from sim.operator import ContactScript, ImpedanceOperator
 
-        wall = _float(args.contact_at, "--contact-at")
-        if not 3.0 < wall < 45.0:
-            raise UserError(f"--contact-at: the wall must be 3 to 45 mm from the start (the master rail is 50 mm), "
-                            f"got {wall:g}")
+        wall = parse_wall_position(args.contact_at, "--contact-at")
         device = HapticMasterDevice(ImpedanceOperator(ContactScript(wall_mm=wall)))
     return config, device
 
 
-def follower_parts(args: argparse.Namespace, limits, rate_hz: float):
-    """(device, haptics): the follower device (lag, or lag + tissue) and its coupling port."""
-    from follower_site.haptics import ContactFollowerDevice, FollowerHaptics
+def follower_device(args: argparse.Namespace, limits):
+    """The lag follower, or the lag follower against a tissue wall (``--wall-stiffness``)."""
+    from follower_site.haptics import ContactFollowerDevice
     from follower_site.sim_device import LagFollowerDevice
 
     if args.wall_stiffness is None:
-        if args.coupling == "direct" and not args.trace:
-            return LagFollowerDevice(limits=limits), None  # exactly the plain follower
-        device = LagFollowerDevice(limits=limits)
-    else:
-        from sim.tissue import ContactEnvironment, TissueWall
+        return LagFollowerDevice(limits=limits)
+    from sim.tissue import ContactEnvironment, TissueWall
 
-        wall = TissueWall(position_mm=_float(args.wall_position, "--wall-position"),
-                          stiffness_n_per_m=wall_stiffness(args.wall_stiffness))
-        device = ContactFollowerDevice(ContactEnvironment(wall=wall), limits=limits)
-    return device, FollowerHaptics(args.coupling, rate_hz=rate_hz, record=bool(args.trace),
-                                   servo_response=device.step_fraction)
+    wall = TissueWall(position_mm=parse_wall_position(args.wall_position, "--wall-position"),
+                      stiffness_n_per_m=parse_wall_stiffness(args.wall_stiffness))
+    return ContactFollowerDevice(ContactEnvironment(wall=wall), limits=limits)
+
+
+def follower_haptics(args: argparse.Namespace, device, rate_hz: float):
+    """The coupling's follower port planned for this device's servo (None: direct with no trace)."""
+    from follower_site.haptics import FollowerHaptics
+
+    if args.coupling == "direct" and not args.trace:
+        return None
+    return FollowerHaptics(args.coupling, rate_hz=rate_hz, record=bool(args.trace),
+                           servo_response=device.step_fraction)
 
 
 def write_trace(args: argparse.Namespace, node) -> None:
@@ -97,7 +79,8 @@ def write_trace(args: argparse.Namespace, node) -> None:
     import numpy as np
 
     from follower_site.haptics import TRACE_FIELDS
-    from master_site.site import MASTER_TRACE_FIELDS, MasterSite
+    from master_site.haptics import MASTER_TRACE_FIELDS
+    from master_site.site import MasterSite
 
     if isinstance(node, MasterSite):
         rows, fields = node.trace, MASTER_TRACE_FIELDS

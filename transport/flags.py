@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from telecath import keys
-from telecath.units import parse_positive_float
+from telecath.core import keys
+from telecath.core.units import parse_positive_float
 from transport.impairment import ImpairmentProfile, load_profile, profile_from_flags
 
 IMPAIRMENT_FLAGS = ("delay", "jitter", "loss", "burst", "duplicate")
@@ -58,7 +58,7 @@ def add_rate_argument(parser: argparse.ArgumentParser) -> None:
 def rate_from_args(args: argparse.Namespace) -> float:
     rate = parse_positive_float(args.rate, "--rate")
     if rate > 5000:
-        from telecath.errors import UserError
+        from telecath.core.errors import UserError
 
         raise UserError(f"--rate: {rate:g} Hz is above the supported 5000 Hz")
     return rate

@@ -14,7 +14,7 @@ import json
 from importlib import resources
 from pathlib import Path
 
-from telecath.errors import UserError
+from telecath.core.errors import UserError
 
 PAPER_DATA = "characterization_paper.csv"
 

@@ -7,7 +7,7 @@ Three parts, kept apart:
   Pure: no clock, no I/O.
 * :func:`render` turns a :class:`Snapshot` into rich renderables. Pure function of the
   snapshot and the width it is drawn at; missing or stale data is marked as such.
-* :class:`DashboardRunner` polls an :class:`~telecath.observer.Observer` and redraws at
+* :class:`DashboardRunner` polls an :class:`~telecath.observe.observer.Observer` and redraws at
   most 10 times a second on a thread of its own, in a process other than the sites'.
 
 The dashboard publishes nothing: it only queries ``telecath/<session>/*/status``.
@@ -15,14 +15,13 @@ The dashboard publishes nothing: it only queries ``telecath/<session>/*/status``
 
 from __future__ import annotations
 
-import argparse
 import math
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass
 
-from telecath.errors import UserError
+from telecath.core.errors import UserError
 
 STALE_AFTER_S = 1.0
 MAX_REFRESH_HZ = 10.0
@@ -366,49 +365,6 @@ class DashboardRunner:
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=5.0)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from telecath.cli_common import add_session_argument
-    from transport.session import add_transport_arguments
-
-    add_session_argument(parser)
-    parser.add_argument("--refresh", default="4", metavar="HZ", help="redraw rate, at most 10 Hz (default 4)")
-    parser.add_argument("--duration", metavar="SECONDS", help="stop after this long (default: until Ctrl-C)")
-    parser.add_argument("--screen", action="store_true", help="use the alternate screen (full-screen view)")
-    add_transport_arguments(parser)
-
-
-def run(args: argparse.Namespace) -> int:
-    import signal
-
-    from telecath.cli_common import session_from_args
-    from telecath.loop import StopFlag
-    from telecath.observer import Observer
-    from telecath.units import parse_duration, parse_positive_float
-    from transport.session import transport_from_args
-
-    session = session_from_args(args)
-    refresh = parse_positive_float(args.refresh, "--refresh")
-    duration = parse_duration(args.duration, "--duration") if args.duration else None
-    transport = transport_from_args(args)
-    if not transport.connect and not transport.listen and not transport.multicast_scouting:
-        raise UserError("dashboard needs --connect ENDPOINT (a site's or router's), --listen, or --scouting")
-    observer = Observer(session, transport=transport)
-    stop = StopFlag()
-    signal.signal(signal.SIGINT, stop.set)
-    signal.signal(signal.SIGTERM, stop.set)
-    from rich.console import Console
-
-    runner = DashboardRunner(observer, DashboardModel(session, time.monotonic()), console=Console(),
-                             refresh_hz=refresh, screen=args.screen)
-    try:
-        runner.start()
-        stop.wait(duration)
-    finally:
-        runner.stop()
-        observer.close()
-    return 0
 
 
 __all__ = ["DashboardModel", "DashboardRunner", "Snapshot", "render", "sparkline"]

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import re
 
-from telecath.errors import UserError
+from telecath.core.errors import UserError
 
 _DURATION = re.compile(r"^\s*([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*(us|µs|ms|s|min)?\s*$")
 _SCALE = {None: 1.0, "s": 1.0, "ms": 1e-3, "us": 1e-6, "µs": 1e-6, "min": 60.0}
@@ -53,4 +53,18 @@ def parse_positive_float(text: str | float, what: str, minimum: float = 0.0, str
     if not math.isfinite(value) or not ok:
         rel = ">" if strict else ">="
         raise UserError(f"{what}: must be a finite number {rel} {minimum:g}, got {text!r}")
+    return value
+
+
+def parse_float(text: str | float, what: str, lo: float = -math.inf, hi: float = math.inf, unit: str = "") -> float:
+    """A finite number within [lo, hi]; ``what`` names the flag or field, ``unit`` the unit in the message."""
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        raise UserError(f"{what}: expected a number{' of ' + unit if unit else ''}, got {text!r}") from None
+    if not math.isfinite(value):
+        raise UserError(f"{what}: must be finite, got {text!r}")
+    if not lo <= value <= hi:
+        suffix = f" {unit}" if unit else ""
+        raise UserError(f"{what}: must be within {lo:g} to {hi:g}{suffix}, got {value:g}")
     return value

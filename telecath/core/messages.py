@@ -12,7 +12,7 @@ import enum
 
 import msgspec
 
-from telecath.joints import Forces, Joints
+from telecath.core.joints import Forces, Joints
 
 PROTOCOL_VERSION = 1
 
@@ -139,12 +139,30 @@ class TipState(msgspec.Struct, kw_only=True):
     version: int = PROTOCOL_VERSION
 
 
+class Transition(msgspec.Struct, frozen=True, kw_only=True):
+    """One mode change of a site (stream ``event``): from which mode to which, when and why.
+
+    ``t``: the site's monotonic time (s); ``seq``: per site, from 1; ``engage_epoch`` and
+    ``session_id``: the master run and epoch the site was on after the transition."""
+
+    site: str
+    seq: int
+    t: float
+    from_mode: str
+    to_mode: str
+    reason: str
+    engage_epoch: int = 0
+    session_id: str = ""
+    version: int = PROTOCOL_VERSION
+
+
 STREAM_TYPES: dict[str, type] = {
     "command": MasterCommand,
     "state": FollowerState,
     "feedback": Feedback,
     "heartbeat": Heartbeat,
     "tip": TipState,
+    "event": Transition,
 }
 
 _encoder = msgspec.msgpack.Encoder()

@@ -15,13 +15,13 @@ import sys
 import threading
 import time
 
-from telecath.errors import UserError
+from telecath.core.errors import UserError
 
 PROGRESS_PERIOD_S = 1.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from telecath.cli_common import add_session_argument
+    from transport.flags import add_session_argument
     from transport.session import add_transport_arguments
 
     add_session_argument(parser)
@@ -39,9 +39,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from telecath.cli_common import session_from_args
-    from telecath.recording import SessionRecorder
-    from telecath.units import parse_duration
+    from telecath.core.units import parse_duration
+    from telecath.observe.recording import SessionRecorder
+    from transport.flags import session_from_args
     from transport.session import open_session, transport_from_args
 
     session = session_from_args(args)

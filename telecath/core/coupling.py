@@ -413,15 +413,15 @@ class FollowerCoupling(_Ports):
 
 # ---------------------------------------------------------------------------- wire form
 def packet_to_wire(kind: CouplingKind, packets):
-    """Three :class:`PortPacket` -> ``telecath.messages.CouplingPacket``."""
-    from telecath.messages import CouplingPacket
+    """Three :class:`PortPacket` -> ``telecath.core.messages.CouplingPacket``."""
+    from telecath.core.messages import CouplingPacket
 
     return CouplingPacket(kind=kind.value, wave=tuple(p.wave for p in packets), e_in=tuple(p.e_in for p in packets),
                           e_out=tuple(p.e_out for p in packets), wave_energy=tuple(p.wave_energy for p in packets))
 
 
 def packet_from_wire(packet) -> list[PortPacket] | None:
-    """``telecath.messages.CouplingPacket`` (or None) -> three :class:`PortPacket` (or None)."""
+    """``telecath.core.messages.CouplingPacket`` (or None) -> three :class:`PortPacket` (or None)."""
     if packet is None:
         return None
     return [PortPacket(packet.wave[i], packet.e_in[i], packet.e_out[i], packet.wave_energy[i]) for i in range(3)]

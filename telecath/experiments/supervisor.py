@@ -14,7 +14,7 @@ import subprocess
 import threading
 from pathlib import Path
 
-from telecath.errors import UserError
+from telecath.core.errors import UserError
 
 
 class SiteChild:

@@ -14,13 +14,18 @@ import signal
 import sys
 import threading
 
-from telecath.cli_common import (add_impairment_arguments, add_rate_argument, add_session_argument,
-                                 profile_from_args, rate_from_args, session_from_args)
-from telecath.errors import UserError
-from telecath.loop import StopFlag
-from telecath.units import parse_duration
+from telecath.core.errors import UserError
+from telecath.core.loop import StopFlag
+from telecath.core.units import parse_duration
+from transport.flags import (
+    add_impairment_arguments,
+    add_rate_argument,
+    add_session_argument,
+    profile_from_args,
+    rate_from_args,
+    session_from_args,
+)
 from transport.session import add_transport_arguments, transport_from_args
-
 
 SITE_SWITCH_INTERVAL_S = 0.0005
 
@@ -63,13 +68,13 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
         add_catheter_arguments(parser)
     add_transport_arguments(parser)
     add_impairment_arguments(parser)
-    from telecath.haptic_setup import add_site_arguments
+    from telecath.cli.haptic_setup import add_site_arguments
 
     add_site_arguments(parser, name)
 
 
 def _parse_scale(text: str, flag: str = "--scale"):
-    from telecath.joints import Joints
+    from telecath.core.joints import Joints
 
     parts = text.split(",")
     try:
@@ -87,7 +92,7 @@ def _master_motion(args: argparse.Namespace):
 
     if not args.scenario:
         return motion_by_name(args.operator)
-    from telecath.joints import JointLimits
+    from telecath.core.joints import JointLimits
 
     limits = JointLimits()
     if args.scenario_speed:
@@ -98,8 +103,8 @@ def _master_motion(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    from telecath import haptic_setup
-    from telecath.site_runtime import SiteRuntime
+    from telecath.cli import haptic_setup
+    from transport.runtime import SiteRuntime
 
     # The loop thread sleeps most of each period; when it wakes while a Zenoh callback or a
     # status query holds the GIL, it waits up to the switch interval (5 ms by default).
@@ -112,16 +117,18 @@ def run(args: argparse.Namespace) -> int:
     transport = transport_from_args(args)
     if site == "master":
         from master_site.sim_device import ScriptedMasterDevice
+        from master_site.core import MasterCoreConfig
         from master_site.site import MasterConfig, MasterSite
-        from sim.scripted import motion_by_name
 
-        config = MasterConfig(rate_hz=rate, scale=_parse_scale(args.scale), record_step_times=args.record_steps)
+        config = MasterConfig(core=MasterCoreConfig(rate_hz=rate, scale=_parse_scale(args.scale)),
+                              record_step_times=args.record_steps)
         device = ScriptedMasterDevice(_master_motion(args))
         config, device = haptic_setup.master_parts(args, config, device)
         runtime = SiteRuntime("master", session, transport, profile)
         node = MasterSite(runtime, device, config, session_id=args.session_id)
     else:
         from follower_site.safety import SafetyConfig
+        from follower_site.core import FollowerCoreConfig
         from follower_site.site import FollowerConfig, FollowerSite
 
         watchdog = parse_duration(args.watchdog, "--watchdog")
@@ -131,9 +138,11 @@ def run(args: argparse.Namespace) -> int:
         from follower_site import mechanism_device
 
         safety = SafetyConfig(watchdog_s=watchdog, max_age_s=max_age, limits=mechanism_device.follower_limits(args))
-        config = FollowerConfig(rate_hz=rate, safety=safety, record_apply_times=args.record_apply)
-        device, haptics = haptic_setup.follower_parts(args, safety.limits, rate)
+        config = FollowerConfig(rate_hz=rate, core=FollowerCoreConfig(safety=safety),
+                                record_apply_times=args.record_apply)
+        device = haptic_setup.follower_device(args, safety.limits)
         device = mechanism_device.device_from_args(args, safety.limits, device)  # homes the feeder
+        haptics = haptic_setup.follower_haptics(args, device, rate)
         runtime = SiteRuntime("follower", session, transport, profile)
         from follower_site import catheter_sim
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import threading
 
-from telecath import keys
+from telecath.core import keys
 from transport.session import TransportConfig, open_session
 
 

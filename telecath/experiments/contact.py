@@ -18,13 +18,21 @@ import tempfile
 import time
 from pathlib import Path
 
-from telecath.cli_common import (add_impairment_arguments, add_rate_argument, add_session_argument,
-                                 impairment_argv, profile_from_args, rate_from_args, session_from_args,
-                                 stderr_progress)
-from telecath.coupling import COUPLING_KINDS
-from telecath.errors import UserError
-from telecath.site_procs import SiteChild
-from telecath.units import parse_duration
+from sim.tissue import parse_wall_position, parse_wall_stiffness
+from telecath.core.coupling import COUPLING_KINDS
+from telecath.core.errors import UserError
+from telecath.core.units import parse_duration
+from telecath.experiments.supervisor import SiteChild
+from transport.flags import (
+    add_impairment_arguments,
+    add_rate_argument,
+    add_session_argument,
+    impairment_argv,
+    profile_from_args,
+    rate_from_args,
+    session_from_args,
+    stderr_progress,
+)
 
 READY_TIMEOUT_S = 20.0
 
@@ -56,22 +64,18 @@ def add_contact_arguments(parser: argparse.ArgumentParser) -> None:
                         help="follower: drop commands older than this relative to the freshest (default: the "
                              "watchdog plus 6 x the largest --jitter, so jitter alone drops nothing)")
     parser.add_argument("--lockstep", action="store_true",
-                        help="run both sites' haptic parts in this process on one simulated clock (sim.contact_loop): "
+                        help="run both sites' haptic parts in this process on one simulated clock (telecath.experiments.lockstep): "
                              "deterministic, about 2 s; no Zenoh, no safety gate, no OS scheduling")
     add_rate_argument(parser)
     add_impairment_arguments(parser)
 
 
 def run_contact(args: argparse.Namespace) -> int:
-    from telecath.haptic_setup import _float, wall_stiffness
-
     session = session_from_args(args)
     rate = rate_from_args(args)
     profile = profile_from_args(args)
-    stiffness = wall_stiffness(args.wall_stiffness)
-    wall = _float(args.wall_position, "--wall-position")
-    if not 5.0 <= wall <= 40.0:
-        raise UserError(f"--wall-position: must be 5 to 40 mm (the master's rail is 50 mm), got {wall:g}")
+    stiffness = parse_wall_stiffness(args.wall_stiffness)
+    wall = parse_wall_position(args.wall_position, "--wall-position")
     duration = parse_duration(args.duration, "--duration")
     if duration < 9.0:
         raise UserError(f"--duration: at least 9 s (the operator pushes at 4.5 to 6 s, then holds), got {duration:g}")
@@ -134,10 +138,10 @@ def run_contact(args: argparse.Namespace) -> int:
 
 def _run_contact_lockstep(args: argparse.Namespace, rate: float, profile, stiffness: float, wall: float,
                           duration: float) -> int:
-    """``--lockstep``: the same script and metrics from :func:`sim.contact_loop.simulate_contact`."""
+    """``--lockstep``: the same script and metrics from :func:`telecath.experiments.lockstep.simulate_contact`."""
     import numpy as np
 
-    from sim.contact_loop import ContactRun, simulate_contact
+    from telecath.experiments.lockstep import ContactRun, simulate_contact
 
     run = ContactRun(coupling=args.coupling, m2f=profile.spec_for("master_to_follower", "command"),
                      f2m=profile.spec_for("follower_to_master", "feedback"), seed=args.seed, wall_mm=wall,
@@ -297,24 +301,3 @@ def _print_contact(result: dict) -> None:
 
 
 # ----------------------------------------------------------------------------- registry
-from telecath.experiments import paths as _paths  # noqa: E402  (issue 7: approaching and path tracking)
-EXPERIMENTS = {
-    "contact": (add_contact_arguments, run_contact,
-                "push the catheter into a simulated tissue wall and hold; report stability and transparency"),
-    "paths": (_paths.add_arguments, _paths.run, "the paper's approaching and path-tracking tests, optionally swept over impairments"),
-}
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    sub = parser.add_subparsers(dest="experiment", metavar="EXPERIMENT", parser_class=type(parser))
-    for name, (add, run_fn, help_text) in EXPERIMENTS.items():
-        p = sub.add_parser(name, help=help_text, description=help_text)
-        add(p)
-        p.set_defaults(_experiment=run_fn)
-
-
-def run(args: argparse.Namespace) -> int:
-    fn = getattr(args, "_experiment", None)
-    if fn is None:
-        raise UserError(f"experiment: name one of {', '.join(EXPERIMENTS)}")
-    return fn(args)

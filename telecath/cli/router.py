@@ -6,7 +6,7 @@ import argparse
 import signal
 import sys
 
-from telecath.loop import StopFlag
+from telecath.core.loop import StopFlag
 from transport.session import add_transport_arguments, open_session, transport_from_args
 
 
@@ -16,7 +16,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from telecath.units import parse_duration
+    from telecath.core.units import parse_duration
 
     if not args.listen and not args.zenoh_config:
         args.listen = ["tcp/0.0.0.0:7447"]

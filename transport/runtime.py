@@ -15,7 +15,7 @@ from collections.abc import Callable
 
 import zenoh
 
-from telecath import keys
+from telecath.core import keys
 from transport.heartbeat import HeartbeatExchange
 from transport.impairment import ImpairmentProfile
 from transport.link import SiteLink

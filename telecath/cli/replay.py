@@ -13,7 +13,7 @@ import argparse
 import json
 import sys
 
-from telecath.errors import UserError
+from telecath.core.errors import UserError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,8 +35,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from telecath.recording import Recording, repair, summarize
-    from telecath.units import parse_positive_float
+    from telecath.core.units import parse_positive_float
+    from telecath.observe.recording import Recording, repair, summarize
 
     Recording(args.file)  # a clear error for a missing file before anything else
     speed = parse_positive_float(args.speed, "--speed")
@@ -89,10 +89,10 @@ def _print_summary(summary: dict, as_json: bool, header: str | None = None) -> N
 def _publish(args: argparse.Namespace, speed: float) -> int:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from telecath import keys
-    from telecath.record_cmd import require_endpoint, stop_on_signals
-    from telecath.recording import live_sites, publish_recording, summarize
-    from telecath.units import parse_duration
+    from telecath.cli.record import require_endpoint, stop_on_signals
+    from telecath.core import keys
+    from telecath.core.units import parse_duration
+    from telecath.observe.recording import live_sites, publish_recording, summarize
     from transport.session import open_session, transport_from_args
 
     wait_s = parse_duration(args.wait_subscribers, "--wait-subscribers")

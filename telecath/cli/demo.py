@@ -18,11 +18,18 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from telecath.cli_common import (add_impairment_arguments, add_rate_argument, add_session_argument,
-                                 impairment_argv, profile_from_args, rate_from_args, session_from_args)
-from telecath.errors import UserError
-from telecath.site_procs import SiteChild
-from telecath.units import parse_duration
+from telecath.core.errors import UserError
+from telecath.core.units import parse_duration
+from telecath.experiments.supervisor import SiteChild
+from transport.flags import (
+    add_impairment_arguments,
+    add_rate_argument,
+    add_session_argument,
+    impairment_argv,
+    profile_from_args,
+    rate_from_args,
+    session_from_args,
+)
 
 FAULT_KINDS = ("kill-master", "kill-follower", "freeze-master")
 _FAULT = re.compile(r"^(?P<kind>[a-z-]+)@(?P<at>.+)$")
@@ -64,7 +71,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_impairment_arguments(parser)
 
 
-_Child = SiteChild  # the site-process helper now lives in telecath.site_procs
+_Child = SiteChild  # the site-process helper now lives in telecath.experiments.supervisor
 
 
 def run(args: argparse.Namespace) -> int:
@@ -105,12 +112,12 @@ def run(args: argparse.Namespace) -> int:
                                    "--operator", args.operator, "--summary", str(log_dir / "master.json")], log_dir)
         master.wait_ready(READY_TIMEOUT_S)
         t_start = time.monotonic()
-        from telecath.observer import Observer
+        from telecath.observe.observer import Observer
 
         observer = Observer(session, endpoint, query_timeout_s=0.3)
         runner = None
         if not args.headless:
-            from telecath.dashboard import DashboardModel, DashboardRunner
+            from telecath.observe.dashboard import DashboardModel, DashboardRunner
 
             model = DashboardModel(session, t_start, title="telecath demo")
             runner = DashboardRunner(observer, model, refresh_hz=4.0, screen=args.dashboard)

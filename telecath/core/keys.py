@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import re
 
-from telecath.errors import UserError
+from telecath.core.errors import UserError
 
 ROOT = "telecath"
 SITES = ("master", "follower")

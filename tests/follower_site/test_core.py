@@ -1,0 +1,263 @@
+"""FollowerCore without Zenoh: every transition of its table, every drop reason, HOLD entry and exit."""
+
+import math
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from follower_site.core import TRANSITIONS, FollowerCore, FollowerCoreConfig, FollowerInbox, FollowerReading
+from follower_site.safety import DROP_REASONS, SafetyConfig
+from telecath.core.joints import Joints
+from telecath.core.machine import IllegalTransition
+from telecath.core.messages import PROTOCOL_VERSION, MasterCommand, Mode
+
+HERE = Joints()
+
+
+def cmd(seq, t, setpoint=HERE, session="s1", engaged=True, epoch=1, velocity=Joints(), version=PROTOCOL_VERSION):
+    return MasterCommand(session_id=session, seq=seq, t_send=t, setpoint=setpoint, velocity=velocity,
+                         engaged=engaged, engage_epoch=epoch, version=version)
+
+
+class Driver:
+    """A core and the device position it sees; ``at(t, *commands)`` runs one tick at t."""
+
+    def __init__(self, mechanism=False, **safety):
+        self.core = FollowerCore(FollowerCoreConfig(safety=SafetyConfig(**safety)), mechanism=mechanism)
+        self.measured = HERE
+        self.faults: tuple[str, ...] = ()
+        self.events = []
+
+    def at(self, t, *commands, presence=(), measured=None):
+        if measured is not None:
+            self.measured = measured
+        out = self.core.step(t, FollowerInbox([(c, t) for c in commands], presence),
+                             FollowerReading(self.measured, mechanism_faults=self.faults))
+        self.events += out.events
+        return out
+
+    @property
+    def mode(self):
+        return self.core.mode
+
+
+def engaged(**safety) -> Driver:
+    d = Driver(**safety)
+    out = d.at(0.0, cmd(1, 0.0))
+    assert d.mode == Mode.ENGAGED and out.device.servo == HERE
+    return d
+
+
+def test_the_table_names_every_mode_and_fault_is_final():
+    assert set(TRANSITIONS) == set(Mode)
+    assert TRANSITIONS[Mode.FAULT] == frozenset()
+    assert Mode.IDLE not in set().union(*TRANSITIONS.values())  # nothing returns to IDLE
+
+
+def test_first_engaging_command_binds_the_session_and_emits_an_event():
+    d = engaged()
+    assert d.core.bound_session == "s1" and d.core.engage_epoch == 1
+    (event,) = d.events
+    assert (event.from_mode, event.to_mode, event.reason) == ("IDLE", "ENGAGED", "engage:epoch 1")
+    assert event.session_id == "s1" and event.engage_epoch == 1 and event.t == 0.0
+
+
+def test_idle_ignores_non_engaging_commands():
+    d = Driver()
+    out = d.at(0.0, cmd(1, 0.0, engaged=False))
+    assert d.mode == Mode.IDLE and out.device.servo is None and not out.device.hold
+    assert d.core.gate.drops == {"not_engaged": 1}
+
+
+def test_each_bad_command_is_dropped_by_reason_and_never_servoed():
+    d = engaged()
+    cases = [
+        (cmd(2, 0.001, version=99), "version"),
+        (cmd(2, 0.001, setpoint=Joints(math.nan, 0, 0)), "not_finite"),
+        (cmd(2, 0.001, velocity=Joints(0, math.inf, 0)), "not_finite"),
+        (cmd(2, 0.001, session="intruder"), "wrong_session"),
+        (cmd(1, 0.001), "stale_seq"),
+        (cmd(2, 0.001, setpoint=Joints(0, 0, 90.0)), "out_of_range"),
+        (cmd(2, 0.001, velocity=Joints(1000.0, 0, 0)), "over_speed"),
+        (cmd(2, 0.001, setpoint=Joints(0.9, 0, 0)), "over_speed"),  # 0.9 mm in 1 ms = 900 mm/s
+        (cmd(2, 0.001, setpoint=Joints(5.0, 0, 0), epoch=2), "jump"),
+    ]
+    for command, reason in cases:
+        before = dict(d.core.gate.drops)
+        out = d.at(0.001, command)
+        assert out.device.servo is None, (command, reason)
+        assert d.core.gate.drops[reason] == before.get(reason, 0) + 1, (command, reason)
+    assert d.mode == Mode.ENGAGED and d.core.applied_seq == 1
+
+
+def test_stale_commands_are_dropped_relative_to_the_freshest():
+    d = Driver(max_age_s=0.1)
+    d.core.step(0.5, FollowerInbox([(cmd(1, 0.0), 0.5)]), FollowerReading(HERE))
+    # Constant 500 ms transit is not staleness: the reference is the freshest transit seen.
+    for seq in range(2, 50):
+        out = d.core.step(seq * 0.001 + 0.5, FollowerInbox([(cmd(seq, seq * 0.001), seq * 0.001 + 0.5)]),
+                          FollowerReading(HERE))
+        assert out.device.servo == HERE
+    d.core.step(0.7, FollowerInbox([(cmd(50, 0.050), 0.7)]), FollowerReading(HERE))
+    assert d.core.gate.drops == {"stale": 1}
+
+
+def test_watchdog_holds_then_only_a_new_epoch_leaves_hold():
+    d = engaged(watchdog_s=0.1)
+    assert d.at(0.05).device.hold is False
+    out = d.at(0.1001)
+    assert d.mode == Mode.HOLD and out.device.hold and d.core.hold_since == 0.1001 and d.core.hold_reason == "watchdog"
+    # Late commands of the old epoch never move it again.
+    assert d.at(0.2, cmd(2, 0.19)).device.servo is None
+    assert d.core.gate.drops["needs_reengage"] == 1 and d.mode == Mode.HOLD
+    # Re-engage with a new epoch, at the current position: accepted.
+    out = d.at(0.3, cmd(3, 0.3, setpoint=Joints(0.2, 0, 0), epoch=2))
+    assert d.mode == Mode.ENGAGED and out.device.servo == Joints(0.2, 0, 0) and d.core.hold_since is None
+    assert [e.reason for e in d.events] == ["engage:epoch 1", "watchdog", "engage:epoch 2"]
+
+
+def test_reengage_far_from_the_current_position_is_refused():
+    d = engaged(watchdog_s=0.1)
+    d.at(0.2)
+    assert d.mode == Mode.HOLD
+    d.at(0.3, cmd(2, 0.3, setpoint=Joints(30.0, 0, 0), epoch=2))
+    assert d.mode == Mode.HOLD and d.core.gate.drops["jump"] == 1
+
+
+def test_clutch_stops_the_device_and_a_new_engage_resumes():
+    d = engaged()
+    out = d.at(0.001, cmd(2, 0.001, engaged=False))
+    assert d.mode == Mode.CLUTCH and out.device.hold and out.device.servo is None
+    out = d.at(0.002, cmd(3, 0.002, epoch=2))
+    assert d.mode == Mode.ENGAGED and out.device.servo == HERE
+
+
+def test_clutch_and_engaged_both_fall_to_hold_on_the_watchdog():
+    d = engaged(watchdog_s=0.1)
+    d.at(0.001, cmd(2, 0.001, engaged=False))
+    d.at(0.2)
+    assert d.mode == Mode.HOLD and d.events[-1].from_mode == "CLUTCH"
+
+
+def test_the_bound_master_going_holds_at_once_and_a_new_master_may_then_bind():
+    d = Driver()
+    d.at(0.0, cmd(1, 0.0), presence=[("s1", True)])
+    d.at(0.001, cmd(1, 0.001, session="s2"))
+    assert d.core.gate.drops["wrong_session"] == 1
+    out = d.at(0.002, presence=[("s1", False)])
+    assert d.mode == Mode.HOLD and d.core.hold_reason == "master_gone" and out.device.hold
+    d.at(1.5, cmd(1, 1.5, session="s2", epoch=1))  # past the alive grace of s1's last command
+    assert d.mode == Mode.ENGAGED and d.core.bound_session == "s2"
+
+
+def test_an_unbound_masters_token_going_does_not_hold():
+    d = engaged()
+    d.at(0.001, cmd(2, 0.001), presence=[("other", True)])
+    d.at(0.002, cmd(3, 0.002), presence=[("other", False)])
+    assert d.mode == Mode.ENGAGED
+
+
+def test_presence_memory_is_bounded():
+    d = Driver()
+    d.at(0.0, presence=[(f"m{i}", True) for i in range(1000)])
+    assert len(d.core._alive) <= 64
+
+
+def test_a_mechanism_fault_holds_and_a_reengage_resumes_the_mechanism():
+    d = Driver(mechanism=True)
+    d.at(0.0, cmd(1, 0.0))
+    d.faults = ("limit:handler_front",)
+    out = d.at(0.001, cmd(2, 0.001))
+    assert d.mode == Mode.HOLD and d.core.hold_reason == "feeder:limit:handler_front" and out.device.hold
+    assert d.core.faults == ["limit:handler_front"] and out.device.servo is None
+    out = d.at(0.002, cmd(3, 0.002, epoch=2))  # the reading still shows the fault the resume clears
+    assert d.mode == Mode.ENGAGED and out.device.resume and out.device.servo == HERE and d.core.faults == []
+    d.faults = ()
+    assert d.at(0.003, cmd(4, 0.003, epoch=2)).device.resume is False and d.mode == Mode.ENGAGED
+
+
+def test_a_fault_latched_on_the_reengage_tick_wins_over_the_resume():
+    d = Driver(mechanism=True)
+    d.at(0.0, cmd(1, 0.0))
+    d.faults = ("limit:handler_front",)
+    d.at(0.001, cmd(2, 0.001))
+    d.faults = ("limit:handler_front", "desync:translation")
+    out = d.at(0.002, cmd(3, 0.002, epoch=2))
+    assert d.mode == Mode.HOLD and not out.device.resume and d.core.hold_reason == "feeder:desync:translation"
+
+
+def test_a_mechanism_fault_while_idle_holds():
+    d = Driver(mechanism=True)
+    d.faults = ("not_loaded",)
+    d.at(0.0)
+    assert d.mode == Mode.HOLD and d.events[-1].from_mode == "IDLE"
+
+
+@pytest.mark.parametrize("start", ["idle", "engaged", "clutch", "hold"])
+def test_a_non_finite_reading_is_a_fault_that_nothing_leaves(start):
+    d = Driver(watchdog_s=0.1)
+    if start != "idle":
+        d.at(0.0, cmd(1, 0.0))
+    if start == "clutch":
+        d.at(0.001, cmd(2, 0.001, engaged=False))
+    if start == "hold":
+        d.at(0.2)
+    out = d.at(0.3, measured=Joints(math.nan, 0, 0))
+    assert d.mode == Mode.FAULT and d.events[-1].reason == "sensor:not_finite" and out.device.servo is None
+    d.measured = HERE
+    out = d.at(0.4, cmd(10, 0.4, epoch=9))
+    assert d.mode == Mode.FAULT and out.device.servo is None and d.core.gate.drops["fault"] == 1
+
+
+def test_an_illegal_transition_is_a_bug_not_a_state():
+    d = Driver()
+    with pytest.raises(IllegalTransition):
+        d.core.machine.go(0.0, Mode.CLUTCH, "test")
+
+
+def test_every_drop_reason_is_documented():
+    import pathlib
+
+    doc = (pathlib.Path(__file__).parents[2] / "docs" / "protocol.md").read_text()
+    missing = [r for r in DROP_REASONS if f"`{r}`" not in doc]
+    assert not missing, f"docs/protocol.md lacks drop reasons {missing}"
+
+
+def test_hold_events_are_bounded_but_all_counted():
+    d = Driver(watchdog_s=0.01)
+    d.core.hold_events = d.core.hold_events.__class__(maxlen=3)
+    t = 0.0
+    for epoch in range(1, 10):
+        d.at(t, cmd(epoch, t, epoch=epoch))
+        t += 0.02
+        d.at(t)
+        t += 0.001
+    assert d.core.holds == 9 and len(d.core.hold_events) == 3
+
+
+finite = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False)
+anyfloat = st.floats(allow_nan=True, allow_infinity=True)
+joints = st.builds(Joints, anyfloat, anyfloat, anyfloat)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from(["s1", "intruder"]), st.integers(-5, 5), joints, joints,
+                          st.booleans(), st.integers(0, 3), finite), max_size=30))
+def test_no_command_sequence_ever_yields_an_unsafe_setpoint(commands):
+    """Whatever arrives, a servoed setpoint is finite, in range, from the bound session and newer."""
+    config = SafetyConfig()
+    d = engaged()
+    last_seq = d.core.gate.last_seq
+    t = 0.0
+    for session, dseq, setpoint, velocity, engaged_, epoch, dt in commands:
+        t += abs(dt) % 0.05
+        seq = max(0, d.core.gate.last_seq + dseq)
+        out = d.at(t, cmd(seq, t, setpoint, session, engaged_, epoch, velocity))
+        if out.device.servo is not None:
+            sp = out.device.servo
+            assert sp.is_finite()
+            assert config.limits.position_violation(sp) is None
+            assert seq > last_seq
+            assert session == d.core.bound_session
+            last_seq = seq

@@ -1,0 +1,190 @@
+"""MasterCore without Zenoh: engage and indexing, clutch, follower HOLD and loss, every transition."""
+
+import pytest
+
+from master_site.core import TRANSITIONS, MasterCore, MasterCoreConfig, MasterInbox, MasterMode, MasterReading
+from master_site.device import MasterDevice
+from master_site.sim_device import ScriptedMasterDevice
+from sim.scripted import motion_by_name
+from telecath.core.errors import UserError
+from telecath.core.joints import Forces, Joints
+from telecath.core.messages import Feedback, Mode
+
+SID = "m1"
+
+
+class Driver:
+    """A core, a hand-positioned handle and a follower that answers by hand."""
+
+    def __init__(self, **config):
+        config.setdefault("scale", Joints(2.0, 1.0, 1.0))
+        config.setdefault("auto_reengage_s", 0.5)
+        self.core = MasterCore(SID, MasterCoreConfig(**config))
+        self.handle = Joints()
+        self.pedal = True
+        self.fb_seq = 0
+        self.events = []
+
+    def feedback(self, measured=Joints(), mode=Mode.ENGAGED, epoch=None, session=SID):
+        self.fb_seq += 1
+        epoch = self.core.engage_epoch if epoch is None else epoch
+        return Feedback(session_id=session, seq=self.fb_seq, t_send=0.0, force=Forces(1.0, 0.0, 0.0),
+                        measured=measured, mode=mode, engage_epoch=epoch)
+
+    def at(self, t, *feedback, rtt=None):
+        out = self.core.step(t, MasterInbox([(fb, t) for fb in feedback], rtt),
+                             MasterReading(self.handle, pedal=self.pedal))
+        self.events += out.events
+        return out
+
+    @property
+    def mode(self):
+        return self.core.mode
+
+    def engaged(self, measured=Joints()):
+        self.at(0.0, self.feedback(measured, Mode.IDLE, epoch=0))
+        out = self.at(0.001, self.feedback(measured, Mode.ENGAGED, epoch=1))
+        assert self.mode == MasterMode.ENGAGED
+        return out
+
+
+def test_the_table_names_every_mode():
+    assert set(TRANSITIONS) == set(MasterMode)
+    assert MasterMode.IDLE not in set().union(*TRANSITIONS.values())
+
+
+def test_sim_device_implements_protocol():
+    assert isinstance(ScriptedMasterDevice(motion_by_name("sweep")), MasterDevice)
+    with pytest.raises(UserError, match="--operator"):
+        motion_by_name("nope")
+
+
+def test_does_not_engage_before_hearing_from_the_follower():
+    d = Driver()
+    out = d.at(0.0)
+    assert out.command.engaged is False and d.mode == MasterMode.IDLE and out.force == Forces()
+
+
+def test_engage_indexes_so_the_follower_does_not_jump_then_waits_for_its_confirmation():
+    d = Driver()
+    d.handle = Joints(10.0, 5.0, 0.0)
+    first = d.at(0.0, d.feedback(Joints(30.0, -20.0, 4.0), Mode.IDLE, epoch=0)).command
+    assert d.mode == MasterMode.ENGAGING
+    assert first.engaged and first.engage_epoch == 1 and first.setpoint == Joints(30.0, -20.0, 4.0)
+    d.handle = Joints(11.0, 6.0, 1.0)  # +1 on each master DOF; T is scaled ×2
+    out = d.at(0.001, d.feedback(Joints(30.0, -20.0, 4.0), Mode.ENGAGED, epoch=1))
+    assert d.mode == MasterMode.ENGAGED
+    assert out.command.setpoint == Joints(32.0, -19.0, 5.0)
+    # Power-consistent: follower = 2 x master in T, so 1 N at the follower is felt as 2 N.
+    assert out.force == Forces(2.0, 0.0, 0.0)
+    assert [(e.from_mode, e.to_mode, e.reason) for e in d.events] == [
+        ("IDLE", "ENGAGING", "pedal_pressed"), ("ENGAGING", "ENGAGED", "follower_engaged")]
+
+
+def test_stale_feedback_does_not_index_an_engage():
+    d = Driver()
+    d.core.step(0.0, MasterInbox([(d.feedback(), 0.0)]), MasterReading(Joints(), pedal=False))
+    d.at(0.3)  # the feedback is 0.3 s old: older than feedback_timeout_s
+    assert d.mode == MasterMode.IDLE
+
+
+def test_foreign_feedback_is_ignored():
+    d = Driver()
+    d.at(0.0, d.feedback(session="someone-else"))
+    assert d.mode == MasterMode.IDLE and d.core.feedback is None
+
+
+def test_pedal_up_indexes_translation_and_rotation_while_the_knob_follows():
+    d = Driver()
+    d.engaged()
+    d.pedal = False
+    d.handle = Joints(20.0, 10.0, 3.0)  # move the handle while T and R are clutched
+    out = d.at(0.002, d.feedback())
+    assert out.command.engaged and out.command.clutch and d.mode == MasterMode.ENGAGED
+    assert out.command.setpoint == Joints(0.0, 0.0, 3.0)
+    assert out.force.T_n == 0.0  # a clutched DOF renders nothing
+    d.pedal = True
+    d.at(0.003, d.feedback())
+    d.handle = Joints(21.0, 11.0, 3.0)
+    out = d.at(0.004, d.feedback())
+    assert out.command.engaged and not out.command.clutch and out.command.engage_epoch == 1
+    assert out.command.setpoint == Joints(2.0, 1.0, 3.0)  # continues from where it was held: no jump
+
+
+def test_pedal_clutching_every_dof_disengages_and_reengages_with_a_new_epoch():
+    d = Driver(scale=Joints(1.0, 1.0, 1.0), pedal_dofs=(True, True, True))
+    d.engaged()
+    d.pedal = False
+    d.handle = Joints(20.0, 0.0, 0.0)
+    out = d.at(0.002, d.feedback())
+    assert d.mode == MasterMode.CLUTCH and out.command.engaged is False and out.command.clutch
+    assert out.force == Forces()
+    d.pedal = True
+    out = d.at(0.003, d.feedback())
+    assert d.mode == MasterMode.ENGAGING
+    assert out.command.engaged and out.command.engage_epoch == 2 and out.command.setpoint == Joints()
+
+
+def test_scale_changes_while_running_without_a_jump():
+    d = Driver()
+    d.engaged()
+    d.handle = Joints(1.0, 0.0, 0.0)
+    assert d.at(0.002, d.feedback()).command.setpoint.T_mm == 2.0
+    d.core.set_scale(0, 0.5)
+    assert d.at(0.003, d.feedback()).command.setpoint.T_mm == 2.0
+    d.handle = Joints(3.0, 0.0, 0.0)
+    assert d.at(0.004, d.feedback()).command.setpoint.T_mm == 3.0
+
+
+def test_follower_hold_on_our_epoch_disengages_then_reengages_with_a_new_epoch():
+    d = Driver()
+    d.engaged()
+    out = d.at(0.1, d.feedback(Joints(1.0, 0, 0), Mode.HOLD, epoch=1))
+    assert d.mode == MasterMode.FOLLOWER_HOLD and out.command.engaged is False
+    assert d.at(0.3, d.feedback(Joints(1.0, 0, 0), Mode.HOLD, epoch=1)).command.engaged is False  # auto_reengage_s
+    out = d.at(0.61, d.feedback(Joints(1.0, 0, 0), Mode.HOLD, epoch=1))
+    assert out.command.engaged and out.command.engage_epoch == 2 and out.command.setpoint == Joints(1.0, 0, 0)
+    assert d.events[-1].reason == "reengage"
+    # A HOLD report still carrying the old epoch does not disengage again.
+    assert d.at(0.62, d.feedback(Joints(1.0, 0, 0), Mode.HOLD, epoch=1)).command.engaged
+
+
+def test_without_auto_reengage_leaving_follower_hold_needs_the_pedal_pressed_again():
+    d = Driver(auto_reengage_s=None)
+    d.engaged()
+    d.at(0.1, d.feedback(mode=Mode.HOLD, epoch=1))
+    for k in range(1, 50):  # the pedal stays down: no new engage, however long
+        assert not d.at(0.1 + k * 0.01, d.feedback(mode=Mode.HOLD, epoch=1)).command.engaged
+    d.pedal = False
+    d.at(0.7, d.feedback(mode=Mode.HOLD, epoch=1))
+    d.pedal = True
+    assert d.at(0.71, d.feedback(mode=Mode.HOLD, epoch=1)).command.engage_epoch == 2
+    assert d.mode == MasterMode.ENGAGING
+
+
+def test_an_unconfirmed_engage_times_out_after_a_second_plus_the_round_trip():
+    d = Driver()
+    d.at(0.0, d.feedback(mode=Mode.IDLE, epoch=0))
+    for k in range(1, 12):  # the follower keeps answering IDLE (it dropped the engage)
+        d.at(k * 0.1, d.feedback(mode=Mode.IDLE, epoch=0), rtt=0.2)
+    assert d.mode == MasterMode.ENGAGING  # 1.1 s: within 1 s plus the 0.2 s round trip
+    d.at(1.25, d.feedback(mode=Mode.IDLE, epoch=0), rtt=0.2)
+    assert d.mode == MasterMode.FOLLOWER_HOLD and d.events[-1].reason == "engage_timeout"
+
+
+def test_silence_loses_the_follower_and_its_return_needs_a_new_engage():
+    d = Driver()
+    d.engaged()
+    out = d.at(0.4)
+    assert d.mode == MasterMode.ENGAGED and out.force == Forces()  # too old to render, not yet lost
+    out = d.at(0.6)
+    assert d.mode == MasterMode.FOLLOWER_LOST and not out.command.engaged
+    d.at(0.7, d.feedback())
+    assert d.mode == MasterMode.FOLLOWER_HOLD and d.events[-1].reason == "follower_back"
+    d.at(1.3, d.feedback())  # auto re-engage 0.5 s later, with a new epoch
+    assert d.mode == MasterMode.ENGAGING and d.core.engage_epoch == 2
+
+
+def test_sequence_numbers_increase_by_one():
+    d = Driver()
+    assert [d.at(k * 0.001).command.seq for k in range(5)] == [1, 2, 3, 4, 5]
