@@ -57,6 +57,8 @@ from bisect import bisect_left
 from collections import deque
 from pathlib import Path
 
+import msgspec
+
 PERIOD_S = 1e-3  # one ping per 1 ms tick (1 kHz), and the control period of (c)
 WARMUP_S = 1.0  # after the first reply, before measuring (routes, caches, allocator)
 FIRST_REPLY_TIMEOUT_S = 15.0
@@ -219,7 +221,7 @@ def _echo_stack(session, name: str):
             "one_way_ms": summarize_ms(forward[1000:]),
             "echo_callback_ms": summarize_ms(hold[1000:]),
             "link_dropped": link.drops.as_dict(),
-            "command_stream": link.stats_snapshot().get("master/command"),
+            "command_stream": msgspec.to_builtins(link.stats_snapshot().get("master/command")),
         }
 
     return finish
@@ -316,7 +318,7 @@ def _ping_stack(session, name: str):
         return t0
 
     def finish() -> dict:
-        report = {"duplicates": dups[0], "feedback_stream": link.stats_snapshot().get("follower/feedback"),
+        report = {"duplicates": dups[0], "feedback_stream": msgspec.to_builtins(link.stats_snapshot().get("follower/feedback")),
                   "link_dropped": link.drops.as_dict()}
         link.close()
         return report

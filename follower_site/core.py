@@ -26,6 +26,7 @@ from follower_site.safety import CommandGate, SafetyConfig, Verdict
 from telecath.core.joints import DOF_NAMES, Forces, Joints
 from telecath.core.machine import ModeHooks, ModeMachine, Transition
 from telecath.core.messages import CouplingPacket, Feedback, MasterCommand, Mode
+from telecath.core.status import HoldEvent, NamedJoints
 
 TRANSITIONS: dict[Mode, frozenset[Mode]] = {
     Mode.IDLE: frozenset({Mode.ENGAGED, Mode.HOLD, Mode.FAULT}),
@@ -100,7 +101,7 @@ class FollowerCore:
         self.applied_seq = 0
         self.hold_since: float | None = None
         self.hold_reason: str | None = None
-        self.hold_events: deque[dict] = deque(maxlen=config.hold_events_kept)
+        self.hold_events: deque[HoldEvent] = deque(maxlen=config.hold_events_kept)
         self.holds = 0
         self.faults: list[str] = []
         self.max_move_in_hold = Joints()
@@ -209,7 +210,7 @@ class FollowerCore:
         self._hold_position = self._measured
         self.max_move_in_hold = Joints()
         self.holds += 1
-        self.hold_events.append({"t": now, "reason": reason, "at": self._measured.as_dict()})
+        self.hold_events.append(HoldEvent(now, reason, NamedJoints.of(self._measured)))
 
     def _enter_stop(self, now: float, reason: str) -> None:
         self._device.hold = True

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import msgspec
 import zenoh
 
 from follower_site.device import FollowerDevice, MechanismReporting
@@ -15,9 +16,10 @@ from follower_site.catheter_sim import TipPublisher
 from follower_site.core import FollowerCore, FollowerCoreConfig, FollowerInbox
 from follower_site.device_io import apply_device_command, read_follower
 from telecath.core import keys
-from telecath.core.joints import FORCE_NAMES
 from telecath.core.loop import LoopTimer, Periodic, StopFlag, run_fixed_rate
 from telecath.core.messages import FeederState, FollowerState, MasterCommand
+from telecath.core.status import (FeederStatus, FeederTotals, FollowerStatus, FollowerSummary, LoopStatus,
+                                  NamedForces, NamedJoints, TipStatus)
 from transport.mailbox import Mailbox
 from transport.runtime import SiteRuntime
 
@@ -63,7 +65,7 @@ class FollowerSite:
         self._liveliness_sub = runtime.zenoh.liveliness().declare_subscriber(
             keys.liveliness_pattern(runtime.session_name, "master"), self._on_master_liveliness, history=True)
         runtime.declare_alive("follower")
-        runtime.status_extra = self._status_extra
+        runtime.loop_status = lambda: LoopStatus(**self.timer.summary())
 
     @property
     def haptics(self):
@@ -128,48 +130,34 @@ class FollowerSite:
                            regrips=f["regrips"], faults=list(f["faults"]))
 
     def _update_live(self, now: float) -> None:
-        s = self.core
-        self.rt.live = {
-            "mode": s.mode.value,
-            "bound_session_id": s.bound_session,
-            "engage_epoch": s.engage_epoch,
-            "measured": self.device.measured_js().as_dict(),
-            "commanded": self.device.setpoint_js().as_dict(),
-            "force": dict(zip(FORCE_NAMES, self.device.measured_jf().as_tuple())),
-            "hold_since": s.hold_since,
-            "hold_reason": s.hold_reason,
-        }
-        if self.catheter is not None:
-            self.rt.live["tip"] = self.catheter.status()
-        if self._mechanism is not None:
-            self.rt.live["feeder"] = self._mechanism.feeder_status()
-            self.rt.live["faults"] = list(self.core.faults)
+        self.rt.live = self.snapshot(now)
+
+    def snapshot(self, now: float) -> FollowerStatus:
+        """The core's and the device's state now (the runtime adds link and loop figures)."""
+        c, device = self.core, self.device
+        return FollowerStatus(
+            session=self.rt.session_name, t=now, mode=c.mode.value, mode_since=c.machine.since,
+            mode_reason=c.machine.reason, engage_epoch=c.engage_epoch, bound_session_id=c.bound_session,
+            measured=NamedJoints.of(device.measured_js()), commanded=NamedJoints.of(device.setpoint_js()),
+            force=NamedForces.of(device.measured_jf()), hold_since=c.hold_since, hold_reason=c.hold_reason,
+            holds=c.holds, faults=list(c.faults), dropped=dict(c.gate.drops), accepted=c.gate.accepted,
+            tracking_error_rms=c.tracking_error_rms(),
+            feeder=FeederStatus(**self._mechanism.feeder_status()) if self._mechanism is not None else None,
+            tip=TipStatus(**self.catheter.status()) if self.catheter is not None else None)
 
     # -------------------------------------------------------------- reporting
-    def _status_extra(self) -> dict:
-        return {
-            "loop": self.timer.summary(),
-            "dropped": dict(self.core.gate.drops),
-            "accepted": self.core.gate.accepted,
-            "tracking_error_rms": self.core.tracking_error_rms(),
-        }
-
-    def summary(self) -> dict:
+    def summary(self) -> FollowerSummary:
+        now = self.rt.clock()
+        self.rt.live = self.snapshot(now)
         status = self.rt.status()
-        status.update({
-            "mode": self.core.mode.value,
-            "hold_events": list(self.core.hold_events),
-            "holds": self.core.holds,
-            "max_move_in_hold": self.core.max_move_in_hold.as_dict(),
-            "measured": self.device.measured_js().as_dict(),
-        })
-        if self._mechanism is not None:
-            status["feeder"] = self._mechanism.feeder_summary()
-        if self.config.record_apply_times:
-            status["apply_times"] = self.apply_times
-        if self.catheter is not None:
-            status["catheter"] = self.catheter.summary()
-        return status
+        c = self.core
+        return FollowerSummary(
+            **msgspec.structs.asdict(status),
+            hold_events=list(c.hold_events),
+            max_move_in_hold=NamedJoints.of(c.max_move_in_hold),
+            feeder_totals=FeederTotals(**self._mechanism.feeder_summary()) if self._mechanism is not None else None,
+            catheter=self.catheter.summary() if self.catheter is not None else None,
+            apply_times=self.apply_times if self.config.record_apply_times else None)
 
     def close(self) -> None:
         if self.tip_pub is not None:

@@ -8,15 +8,18 @@ what arrived, publishes its command and events and drives the handle's motors.
 from __future__ import annotations
 
 from collections import deque
+
+import msgspec
 from dataclasses import dataclass
 
 from master_site.core import MasterCore, MasterCoreConfig, MasterInbox
 from master_site.device import MasterDevice
 from master_site.device_io import read_master
 from master_site.haptics import trace_row
-from telecath.core.joints import FORCE_NAMES, Joints
+from telecath.core.joints import Joints
 from telecath.core.loop import LoopTimer, Periodic, StopFlag, run_fixed_rate
 from telecath.core.messages import Feedback
+from telecath.core.status import EngageEvent, LoopStatus, MasterStatus, MasterSummary, NamedForces, NamedJoints
 from transport.mailbox import Mailbox
 from transport.runtime import SiteRuntime, new_session_id
 
@@ -51,7 +54,7 @@ class MasterSite:
         self._feedback: Mailbox[tuple[Feedback, float]] = Mailbox(
             MAILBOX_SIZE, lambda: runtime.link.drops.add("feedback:mailbox_full"))
         self.feedback_seen_at: deque[tuple[int, float]] = deque(maxlen=100000)
-        self.engage_events: deque[dict] = deque(maxlen=EVENTS_KEPT)
+        self.engage_events: deque[EngageEvent] = deque(maxlen=EVENTS_KEPT)
         self.step_events: list[dict] = []
         self._last_handle: Joints | None = None
 
@@ -61,7 +64,7 @@ class MasterSite:
         link.subscribe("follower", "feedback", self._on_feedback, stats_filter=self._is_ours)
         link.subscribe("follower", "heartbeat", runtime.on_peer_heartbeat)
         runtime.declare_alive(self.session_id)
-        runtime.status_extra = self._status_extra
+        runtime.loop_status = lambda: LoopStatus(**self.timer.summary())
 
     def _is_ours(self, message) -> bool:
         return message.session_id in (self.session_id, "")
@@ -88,7 +91,8 @@ class MasterSite:
         for event in out.events:
             self.event_pub.put(event)
             if event.to_mode in ("ENGAGING", "FOLLOWER_HOLD"):
-                self.engage_events.append({"t": now, "event": event.reason, "epoch": event.engage_epoch})
+                name = "engage" if event.to_mode == "ENGAGING" else event.reason
+                self.engage_events.append(EngageEvent(now, name, event.engage_epoch))
         if self.config.record_step_times:
             self._record_step(now, reading.handle, out.command.seq)
         if self.config.record_trace:
@@ -104,30 +108,27 @@ class MasterSite:
         self.core.set_scale(dof, value)
 
     def _update_live(self, now: float) -> None:
-        latest = self.core.feedback
-        core = self.core
-        self.rt.live = {
-            "mode": core.mode.value,
-            "session_id": self.session_id,
-            "engage_epoch": core.engage_epoch,
-            "handle": self.device.measured_js().as_dict(),
-            "setpoint": core.setpoint.as_dict(),
-            "follower_measured": latest[0].measured.as_dict() if latest else None,
-            "follower_mode": latest[0].mode.value if latest else None,
-            "force": dict(zip(FORCE_NAMES, latest[0].force.as_tuple())) if latest else None,
-            "feedback_age_s": round(now - latest[1], 4) if latest else None,
-        }
+        self.rt.live = self.snapshot(now)
 
-    def _status_extra(self) -> dict:
-        return {"loop": self.timer.summary(), "seq": self.core.seq}
+    def snapshot(self, now: float) -> MasterStatus:
+        """The core's and the handle's state now (the runtime adds link and loop figures)."""
+        core, latest = self.core, self.core.feedback
+        fb = latest[0] if latest is not None else None
+        return MasterStatus(
+            session=self.rt.session_name, t=now, mode=core.mode.value, mode_since=core.machine.since,
+            mode_reason=core.machine.reason, engage_epoch=core.engage_epoch, session_id=self.session_id,
+            handle=NamedJoints.of(self.device.measured_js()), setpoint=NamedJoints.of(core.setpoint),
+            follower_measured=NamedJoints.of(fb.measured) if fb is not None else None,
+            follower_mode=fb.mode.value if fb is not None else None,
+            force=NamedForces.of(fb.force) if fb is not None else None,
+            feedback_age_s=round(now - latest[1], 4) if latest is not None else None, seq=core.seq)
 
-    def summary(self) -> dict:
-        status = self.rt.status()
-        status["engage_events"] = list(self.engage_events)
-        if self.config.record_step_times:
-            status["step_events"] = self.step_events
-            status["feedback_seen_at"] = list(self.feedback_seen_at)
-        return status
+    def summary(self) -> MasterSummary:
+        self.rt.live = self.snapshot(self.rt.clock())
+        record = self.config.record_step_times
+        return MasterSummary(**msgspec.structs.asdict(self.rt.status()), engage_events=list(self.engage_events),
+                             step_events=self.step_events if record else None,
+                             feedback_seen_at=list(self.feedback_seen_at) if record else None)
 
     def close(self) -> None:
         self.device.close()

@@ -19,6 +19,7 @@ import zenoh
 
 from telecath.core import keys
 from telecath.core.messages import decoder_for, encode
+from telecath.core.status import StreamStatus
 from transport.impairment import DelayLine, ImpairedInlet, ImpairmentProfile
 from transport.stats import StreamStats
 
@@ -164,11 +165,11 @@ class SiteLink:
         self._closables.append(sub)
         return sub
 
-    def stats_snapshot(self) -> dict:
+    def stats_snapshot(self) -> dict[str, StreamStatus]:
         now = self.clock()
         return {
-            name: {**sub.stats.snapshot(now), "impairment": sub.inlet.spec.describe(),
-                   "impairment_dropped": sub.inlet.dropped_by_impairment}
+            name: StreamStatus(**sub.stats.snapshot(now), impairment=sub.inlet.spec.describe(),
+                               impairment_dropped=sub.inlet.dropped_by_impairment)
             for name, sub in self.subscribers.items()
         }
 

@@ -1,9 +1,9 @@
 """What both sites share around their control loop: Zenoh session, link, heartbeat,
 liveliness token and the status queryable.
 
-The loop only swaps a small ``live`` dict at a low rate; the status queryable composes
-the full JSON snapshot (link statistics, drop counters, loop jitter) on Zenoh's
-thread, so a status query never runs inside a control tick.
+The loop only swaps its typed status snapshot (``live``, a :class:`telecath.core.status.SiteStatus`)
+at a low rate; the status queryable adds the link statistics and loop jitter and encodes the JSON
+on Zenoh's thread, so a status query never runs inside a control tick.
 """
 
 from __future__ import annotations
@@ -13,9 +13,11 @@ import secrets
 import time
 from collections.abc import Callable
 
+import msgspec
 import zenoh
 
 from telecath.core import keys
+from telecath.core.status import LoopStatus, RttStatus, SiteStatus, encode_json
 from transport.heartbeat import HeartbeatExchange
 from transport.impairment import ImpairmentProfile
 from transport.link import SiteLink
@@ -38,8 +40,8 @@ class SiteRuntime:
         self.link = SiteLink(self.zenoh, self.session_name, site, profile, clock)
         self.heartbeat = HeartbeatExchange(site)
         self.heartbeat_pub = self.link.publisher("heartbeat")
-        self.live: dict = {}
-        self.status_extra: Callable[[], dict] = dict
+        self.live: SiteStatus | None = None
+        self.loop_status: Callable[[], LoopStatus] = LoopStatus
         self._token = None
         self._status_key = keys.status_key(self.session_name, site)
         self._queryable = self.zenoh.declare_queryable(self._status_key, self._on_status)
@@ -57,26 +59,26 @@ class SiteRuntime:
     def on_peer_heartbeat(self, heartbeat, now: float) -> None:
         self.heartbeat.incoming(heartbeat, now)
 
-    def status(self) -> dict:
-        return {
-            "site": self.site,
-            "session": self.session_name,
-            "t": self.clock(),
-            **self.live,
-            "link": self.link.stats_snapshot(),
-            "rtt_ms": self.heartbeat.rtt.percentiles_ms(),
-            "link_dropped": self.link.drops.as_dict(),
-            **self.status_extra(),
-        }
+    def status(self) -> SiteStatus | None:
+        """The loop's latest snapshot with the link, round trip and loop figures of now (None before one)."""
+        live = self.live
+        if live is None:
+            return None
+        return msgspec.structs.replace(live, t=self.clock(), loop=self.loop_status(), link=self.link.stats_snapshot(),
+                                       rtt_ms=RttStatus(**self.heartbeat.rtt.percentiles_ms()),
+                                       link_dropped=self.link.drops.as_dict())
 
     def _on_status(self, query: zenoh.Query) -> None:
         try:
-            payload = json.dumps(self.status(), default=_json_default)
+            status = self.status()
+            payload = encode_json(status) if status is not None else None
         except Exception as exc:  # never let a status bug kill Zenoh's thread silently
-            payload = json.dumps({"site": self.site, "error": repr(exc)})
+            payload = json.dumps({"site": self.site, "error": repr(exc)}).encode()
+        if payload is None:
+            return  # not started yet: no reply rather than an incomplete one
         # Reply on our own key, not the query's: a wildcard query (``telecath/<s>/*/status``) would
         # otherwise get both sites' replies on one key, and Zenoh's consolidation keeps only one.
-        query.reply(self._status_key, payload.encode())
+        query.reply(self._status_key, payload)
 
     def close(self) -> None:
         for item in (self._queryable, self._token):
@@ -88,10 +90,3 @@ class SiteRuntime:
         self.link.close()
         self.zenoh.close()
 
-
-def _json_default(obj):
-    if hasattr(obj, "as_dict"):
-        return obj.as_dict()
-    if hasattr(obj, "value"):
-        return obj.value
-    raise TypeError(f"not JSON serializable: {type(obj).__name__}")

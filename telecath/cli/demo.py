@@ -18,7 +18,11 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import msgspec
+
 from telecath.core.errors import UserError
+from telecath.core.status import (AnyStatus, FollowerStatus, FollowerSummary, LoopStatus, MasterStatus, MasterSummary,
+                                  RttStatus, load_summary)
 from telecath.core.units import parse_duration
 from telecath.experiments.supervisor import SiteChild
 from transport.flags import (
@@ -180,91 +184,80 @@ def _inject(fault: Fault, master: _Child, follower: _Child) -> float:
     return t
 
 
-def _progress(latest: dict, elapsed: float, duration: float) -> None:
-    f = latest.get("follower", {})
-    m = latest.get("master", {})
-    rtt = (m.get("rtt_ms") or {}).get("p50")
-    print(f"[{elapsed:5.1f}/{duration:g} s] follower {f.get('mode', '?')}, "
+def _progress(latest: dict[str, AnyStatus], elapsed: float, duration: float) -> None:
+    follower, master = latest.get("follower"), latest.get("master")
+    rtt = master.rtt_ms.p50 if master is not None else None
+    print(f"[{elapsed:5.1f}/{duration:g} s] follower {follower.mode if follower else '?'}, "
           f"RTT p50 {rtt if rtt is not None else '-'} ms", file=sys.stderr, flush=True)
 
 
-def _load(path: Path) -> dict | None:
-    try:
-        return json.loads(path.read_text())
-    except (FileNotFoundError, json.JSONDecodeError):
-        return None
-
-
-def _summarize(log_dir: Path, last_status: dict, t_fault: dict, duration: float, impairment: dict,
-               session: str, endpoint: str) -> dict:
-    master = _load(log_dir / "master.json") or last_status.get("master") or {}
-    follower = _load(log_dir / "follower.json") or last_status.get("follower") or {}
-
-    def site_block(s: dict) -> dict:
-        loop = s.get("loop") or {}
-        return {
-            "loop_hz": loop.get("loop_hz"),
-            "period_jitter_p50_us": loop.get("period_jitter_p50_us"),
-            "period_jitter_p99_us": loop.get("period_jitter_p99_us"),
-            "period_jitter_max_us": loop.get("period_jitter_max_us"),
-            "overruns": loop.get("overruns"),
-            "mode": s.get("mode"),
-            "final": "summary" if s.get("t") is not None else "missing",
-        }
-
-    m_link, f_link = master.get("link") or {}, follower.get("link") or {}
-    hold_events = follower.get("hold_events") or []
-    hold_latency = None
-    t_kill = t_fault.get("kill-master") or t_fault.get("freeze-master")
-    if t_kill is not None:
-        after = [e["t"] for e in hold_events if e["t"] >= t_kill]
-        hold_latency = round((after[0] - t_kill) * 1e3, 2) if after else None
-    dropped = dict(follower.get("dropped") or {})
-    for reason, n in (follower.get("link_dropped") or {}).items():
-        dropped[reason] = dropped.get(reason, 0) + n
-    for reason, n in (master.get("link_dropped") or {}).items():
-        dropped[f"master:{reason}"] = dropped.get(f"master:{reason}", 0) + n
+def _site_block(s: MasterStatus | FollowerStatus | None) -> dict:
+    loop = s.loop if s is not None else LoopStatus()
     return {
+        "loop_hz": loop.loop_hz if s is not None else None,
+        "period_jitter_p50_us": loop.period_jitter_p50_us,
+        "period_jitter_p99_us": loop.period_jitter_p99_us,
+        "period_jitter_max_us": loop.period_jitter_max_us,
+        "overruns": loop.overruns if s is not None else None,
+        "mode": s.mode if s is not None else None,
+        "final": "summary" if isinstance(s, (MasterSummary, FollowerSummary)) else (
+            "status" if s is not None else "missing"),
+    }
+
+
+def _hold_latency_ms(follower: FollowerSummary | None, t_fault: dict) -> float | None:
+    """From a kill or freeze of the master to the follower's next HOLD (ms), if both happened."""
+    t_kill = t_fault.get("kill-master") or t_fault.get("freeze-master")
+    if t_kill is None or follower is None:
+        return None
+    after = [e.t for e in follower.hold_events if e.t >= t_kill]
+    return round((after[0] - t_kill) * 1e3, 2) if after else None
+
+
+def _summarize(log_dir: Path, last_status: dict[str, AnyStatus], t_fault: dict, duration: float, impairment: dict,
+               session: str, endpoint: str) -> dict:
+    """The demo's JSON summary from the sites' typed summaries (their last status if a site left none)."""
+    master = load_summary(log_dir / "master.json", MasterSummary) or last_status.get("master")
+    follower = load_summary(log_dir / "follower.json", FollowerSummary) or last_status.get("follower")
+    m_link = master.link if master is not None else {}
+    f_link = follower.link if follower is not None else {}
+    f_summary = follower if isinstance(follower, FollowerSummary) else None
+    dropped: dict[str, int] = {}
+    if follower is not None:
+        dropped = {**follower.dropped}
+        for reason, n in follower.link_dropped.items():
+            dropped[reason] = dropped.get(reason, 0) + n
+    for reason, n in (master.link_dropped if master is not None else {}).items():
+        dropped[f"master:{reason}"] = dropped.get(f"master:{reason}", 0) + n
+    command, feedback = f_link.get("master/command"), m_link.get("follower/feedback")
+    return msgspec.to_builtins({
         "session": session,
         "endpoint": endpoint,
         "duration_s": duration,
         "impairment": impairment,
         "faults": {k: True for k in t_fault},
-        "sites": {"master": site_block(master), "follower": site_block(follower)},
+        "sites": {"master": _site_block(master), "follower": _site_block(follower)},
         "link": {
-            "rtt_ms": {k: v for k, v in (master.get("rtt_ms") or {}).items()},
-            "rtt_ms_follower": follower.get("rtt_ms"),
-            "loss": {
-                "master_to_follower": (f_link.get("master/command") or {}).get("loss"),
-                "follower_to_master": (m_link.get("follower/feedback") or {}).get("loss"),
-            },
-            "jitter_ms": {
-                "master_to_follower": (f_link.get("master/command") or {}).get("jitter_ms"),
-                "follower_to_master": (m_link.get("follower/feedback") or {}).get("jitter_ms"),
-            },
+            "rtt_ms": master.rtt_ms if master is not None else RttStatus(),
+            "rtt_ms_follower": follower.rtt_ms if follower is not None else None,
+            "loss": {"master_to_follower": command.loss if command else None,
+                     "follower_to_master": feedback.loss if feedback else None},
+            "jitter_ms": {"master_to_follower": command.jitter_ms if command else None,
+                          "follower_to_master": feedback.jitter_ms if feedback else None},
             "streams": {"master": m_link, "follower": f_link},
         },
-        "tracking_error_rms": follower.get("tracking_error_rms"),
-        "feeder": _feeder_block(follower.get("feeder")),
-        "commands_accepted": follower.get("accepted"),
-        "follower_mode": follower.get("mode"),
-        "follower_measured": follower.get("measured"),
-        "master_setpoint": (master.get("setpoint") if master else None),
-        "hold_events": hold_events,
-        "hold_latency_ms": hold_latency,
-        "max_move_in_hold": follower.get("max_move_in_hold"),
+        "tracking_error_rms": follower.tracking_error_rms if follower is not None else None,
+        "feeder": f_summary.feeder_totals if f_summary is not None else None,
+        "commands_accepted": follower.accepted if follower is not None else None,
+        "follower_mode": follower.mode if follower is not None else None,
+        "follower_measured": follower.measured if follower is not None else None,
+        "master_setpoint": master.setpoint if master is not None else None,
+        "hold_events": f_summary.hold_events if f_summary is not None else [],
+        "hold_latency_ms": _hold_latency_ms(f_summary, t_fault),
+        "max_move_in_hold": f_summary.max_move_in_hold if f_summary is not None else None,
         "dropped": dropped,
         "logs": str(log_dir),
-    }
-
-
-def _feeder_block(feeder: dict | None) -> dict | None:
-    """The follower's feeder totals (None with a follower that has no feeder)."""
-    if not feeder:
-        return None
-    keys = ("strokes", "regrips", "min_grippers_closed", "max_shaft_strain_mm", "max_rotation_desync_deg", "faults",
-            "phase", "stroke_mm", "limits")
-    return {k: feeder.get(k) for k in keys}
+    })
 
 
 def _print_human(summary: dict) -> None:

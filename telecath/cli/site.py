@@ -16,6 +16,7 @@ import threading
 
 from telecath.core.errors import UserError
 from telecath.core.loop import StopFlag
+from telecath.core.status import encode_json
 from telecath.core.units import parse_duration
 from transport.flags import (
     add_impairment_arguments,
@@ -169,13 +170,14 @@ def run(args: argparse.Namespace) -> int:
             viewer.wait(timeout=5)
         node.close()
         runtime.close()
+    payload = encode_json(summary)
     if args.summary:
-        with open(args.summary, "w") as fh:
-            json.dump(summary, fh)
+        with open(args.summary, "wb") as fh:
+            fh.write(payload)
     if args.events:
         _event("stopped", site=site)
     if args.json:
-        print(json.dumps(summary))
+        print(payload.decode())
     return 0
 
 

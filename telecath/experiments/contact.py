@@ -21,6 +21,7 @@ from pathlib import Path
 from sim.tissue import parse_wall_position, parse_wall_stiffness
 from telecath.core.coupling import COUPLING_KINDS
 from telecath.core.errors import UserError
+from telecath.core.status import FollowerSummary, load_summary
 from telecath.core.units import parse_duration
 from telecath.experiments.supervisor import SiteChild
 from transport.flags import (
@@ -128,11 +129,12 @@ def run_contact(args: argparse.Namespace) -> int:
     delay = {d: profile.default[d].delay_s for d in ("master_to_follower", "follower_to_master")}
     result = analyze_contact(log_dir, wall_mm=wall, delay_m2f_s=delay["master_to_follower"])
     result["mode"] = "processes"
-    follower_summary = _load_json(log_dir / "follower.json")
+    follower_summary = load_summary(log_dir / "follower.json", FollowerSummary)
+    if follower_summary is None:
+        raise UserError(f"follower site left no readable summary in {log_dir}")
     # HOLDs while the master ran (its exit at the end shows up as a final "master_gone")
-    holds = [e for e in follower_summary.get("hold_events") or [] if e.get("reason") != "master_gone"]
-    result["follower_holds"] = len(holds)
-    result["dropped"] = follower_summary.get("dropped")
+    result["follower_holds"] = sum(1 for e in follower_summary.hold_events if e.reason != "master_gone")
+    result["dropped"] = follower_summary.dropped
     return _report_contact(args, result, stiffness, wall, duration, rate, profile, str(log_dir))
 
 
@@ -171,13 +173,6 @@ def _report_contact(args: argparse.Namespace, result: dict, stiffness: float, wa
     else:
         _print_contact(result)
     return 0
-
-
-def _load_json(path: Path) -> dict:
-    try:
-        return json.loads(path.read_text())
-    except (FileNotFoundError, json.JSONDecodeError):
-        return {}
 
 
 def _detrended_rms(t, x) -> float | None:

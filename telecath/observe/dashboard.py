@@ -22,6 +22,7 @@ from collections import deque
 from dataclasses import dataclass
 
 from telecath.core.errors import UserError
+from telecath.core.status import AnyStatus, MasterStatus, NamedForces, NamedJoints, RttStatus
 
 STALE_AFTER_S = 1.0
 MAX_REFRESH_HZ = 10.0
@@ -62,7 +63,7 @@ class Snapshot:
 
     session: str
     elapsed_s: float
-    status: dict[str, dict]
+    status: dict[str, AnyStatus]
     age_s: dict[str, float | None]
     rtt_history: list[float | None]
     error_history: list[float | None]
@@ -78,7 +79,7 @@ class DashboardModel:
         self.session = session
         self.title = title
         self._t0 = started_at
-        self.status: dict[str, dict] = {}
+        self.status: dict[str, AnyStatus] = {}
         self.received_at: dict[str, float] = {}
         self.rtt_history: deque[float | None] = deque(maxlen=HISTORY)
         self.error_history: deque[float | None] = deque(maxlen=HISTORY)
@@ -89,18 +90,19 @@ class DashboardModel:
     def _alert(self, now: float, level: str, text: str) -> None:
         self.alerts.append(Alert(round(now - self._t0, 1), level, text))
 
-    def ingest(self, site: str, status: dict, now: float) -> None:
-        previous = self.status.get(site, {})
-        if previous.get("mode") != status.get("mode"):
-            level = "error" if status.get("mode") in ("HOLD", "FAULT") else "info"
-            reason = f" ({status['hold_reason']})" if status.get("hold_reason") and status.get("mode") == "HOLD" else ""
-            self._alert(now, level, f"{site}: {previous.get('mode', '—')} → {status.get('mode')}{reason}")
-        old_drops = {**previous.get("dropped", {}), **previous.get("link_dropped", {})}
-        for reason, count in {**status.get("dropped", {}), **status.get("link_dropped", {})}.items():
-            if count > old_drops.get(reason, 0) and previous:
-                self._alert(now, "warn", f"{site}: dropped {count - old_drops.get(reason, 0)} × {reason}")
-        old_faults = set(previous.get("faults") or [])
-        for fault in set(status.get("faults") or []) - old_faults:
+    def ingest(self, site: str, status: AnyStatus, now: float) -> None:
+        previous = self.status.get(site)
+        if previous is None or previous.mode != status.mode:
+            level = "error" if status.mode in ("HOLD", "FAULT", "FOLLOWER_LOST") else "info"
+            why = f" ({status.mode_reason})" if status.mode_reason and level == "error" else ""
+            self._alert(now, level, f"{site}: {previous.mode if previous else '—'} → {status.mode}{why}")
+        if previous is not None:
+            old_drops = _drops(previous)
+            for reason, count in _drops(status).items():
+                if count > old_drops.get(reason, 0):
+                    self._alert(now, "warn", f"{site}: dropped {count - old_drops.get(reason, 0)} × {reason}")
+        old_faults = set(getattr(previous, "faults", ()) or ())
+        for fault in sorted(set(getattr(status, "faults", ()) or ()) - old_faults):
             self._alert(now, "error", f"{site}: fault {fault}")
         if self._stale.get(site):
             self._alert(now, "info", f"{site}: data again")
@@ -110,14 +112,12 @@ class DashboardModel:
 
     def sample(self, now: float) -> None:
         """Append one point to the histories and check staleness (call at the refresh rate)."""
-        master = self.status.get("master", {})
-        rtt = (master.get("rtt_ms") or {}).get("p50") if self._fresh("master", now) else None
-        self.rtt_history.append(rtt)
-        follower = self.status.get("follower", {})
+        master = self.status.get("master")
+        self.rtt_history.append(master.rtt_ms.p50 if master is not None and self._fresh("master", now) else None)
+        follower = self.status.get("follower")
         err = None
-        if self._fresh("follower", now) and follower.get("measured") and follower.get("commanded"):
-            m, c = follower["measured"], follower["commanded"]
-            err = abs(c.get("T_mm", 0.0) - m.get("T_mm", 0.0))
+        if follower is not None and self._fresh("follower", now):
+            err = abs(follower.commanded.T_mm - follower.measured.T_mm)
         self.error_history.append(err)
         for site in SITES:
             if site in self.received_at and not self._fresh(site, now) and not self._stale.get(site):
@@ -142,6 +142,11 @@ class DashboardModel:
         )
 
 
+def _drops(status: AnyStatus) -> dict[str, int]:
+    """Command drops (the follower's gate) and link drops of one site, by reason."""
+    return {**getattr(status, "dropped", {}), **status.link_dropped}
+
+
 # ----------------------------------------------------------------------------- rendering
 
 def _fmt(value, unit: str = "", digits: int = 2) -> str:
@@ -152,60 +157,58 @@ def _fmt(value, unit: str = "", digits: int = 2) -> str:
     return f"{value}{unit}"
 
 
-def _joints(d: dict | None) -> str:
-    if not d:
+def _joints(q: NamedJoints | None) -> str:
+    if q is None:
         return "—"
-    return f"T {d.get('T_mm', float('nan')):7.2f} mm  R {d.get('R_deg', float('nan')):7.1f}°  " \
-           f"B {d.get('B_deg', float('nan')):6.1f}°"
+    return f"T {q.T_mm:7.2f} mm  R {q.R_deg:7.1f}°  B {q.B_deg:6.1f}°"
 
 
-def _forces(d: dict | None) -> str:
-    if not d:
+def _forces(f: NamedForces | None) -> str:
+    if f is None:
         return "—"
-    return f"T {d.get('T_n', 0.0):6.3f} N  R {d.get('R_mnm', 0.0):6.2f} mN·m  B {d.get('B_mnm', 0.0):6.2f} mN·m"
+    return f"T {f.T_n:6.3f} N  R {f.R_mnm:6.2f} mN·m  B {f.B_mnm:6.2f} mN·m"
 
 
-MODE_STYLE = {"ENGAGED": "bold green", "CLUTCH": "yellow", "IDLE": "cyan", "HOLD": "bold red",
-              "FAULT": "bold white on red", "HOMING": "magenta", "READY": "green"}
+MODE_STYLE = {"ENGAGED": "bold green", "ENGAGING": "green", "CLUTCH": "yellow", "IDLE": "cyan", "HOLD": "bold red",
+              "FOLLOWER_HOLD": "bold red", "FOLLOWER_LOST": "bold red", "FAULT": "bold white on red"}
 
 
-def _site_panel(site: str, status: dict, age: float | None, narrow: bool):
+def _site_panel(site: str, status: AnyStatus | None, age: float | None, narrow: bool):
     from rich.panel import Panel
     from rich.table import Table
     from rich.text import Text
 
+    if status is None or age is None:
+        return Panel(Text("no data yet", style="dim italic"), title=site, border_style="dim")
     table = Table.grid(padding=(0, 1))
     table.add_column(style="dim", no_wrap=True)
     table.add_column(overflow="fold")
-    if age is None:
-        return Panel(Text("no data yet", style="dim italic"), title=site, border_style="dim")
     stale = age > STALE_AFTER_S
-    mode = status.get("mode", "—")
-    mode_text = Text(str(mode), style=MODE_STYLE.get(str(mode), ""))
+    mode_text = Text(status.mode, style=MODE_STYLE.get(status.mode, ""))
     if stale:
-        mode_text = Text(f"{mode} (no data for {age:.1f} s)", style="bold yellow")
+        mode_text = Text(f"{status.mode} (no data for {age:.1f} s)", style="bold yellow")
     table.add_row("mode", mode_text)
-    if site == "master":
-        table.add_row("handle", _joints(status.get("handle")))
-        table.add_row("setpoint", _joints(status.get("setpoint")))
-        table.add_row("feedback", _forces(status.get("force")))
-        table.add_row("fb age", _fmt(status.get("feedback_age_s"), " s", 3))
-    else:
-        table.add_row("commanded", _joints(status.get("commanded")))
-        table.add_row("measured", _joints(status.get("measured")))
-        table.add_row("force", _forces(status.get("force")))
-        err = status.get("tracking_error_rms") or {}
-        table.add_row("track rms", "  ".join(f"{k} {_fmt(v, '', 3)}" for k, v in err.items()) or "—")
-    for block in ("coupling", "feeder"):
-        if status.get(block):
-            value = status[block]
-            text = "  ".join(f"{k} {_fmt(v, '', 4)}" for k, v in value.items()) if isinstance(value, dict) else str(value)
-            table.add_row(block, text)
-    loop = status.get("loop") or {}
-    table.add_row("loop", f"{_fmt(loop.get('loop_hz'), ' Hz', 1)}  jitter p99 {_fmt(loop.get('period_jitter_p99_us'), ' µs', 0)}"
-                          f"  overruns {_fmt(loop.get('overruns'))}")
-    style = "yellow" if stale else ("red" if mode in ("HOLD", "FAULT") else "blue")
+    for label, text in _site_rows(status):
+        table.add_row(label, text)
+    loop = status.loop
+    table.add_row("loop", f"{_fmt(loop.loop_hz, ' Hz', 1)}  jitter p99 {_fmt(loop.period_jitter_p99_us, ' µs', 0)}"
+                          f"  overruns {_fmt(loop.overruns)}")
+    style = "yellow" if stale else ("red" if status.mode in ("HOLD", "FAULT", "FOLLOWER_LOST") else "blue")
     return Panel(table, title=f"{site}", border_style=style)
+
+
+def _site_rows(status: AnyStatus) -> list[tuple[str, str]]:
+    if isinstance(status, MasterStatus):
+        return [("handle", _joints(status.handle)), ("setpoint", _joints(status.setpoint)),
+                ("feedback", _forces(status.force)), ("fb age", _fmt(status.feedback_age_s, " s", 3))]
+    rows = [("commanded", _joints(status.commanded)), ("measured", _joints(status.measured)),
+            ("force", _forces(status.force)),
+            ("track rms", "  ".join(f"{k} {_fmt(v, '', 3)}" for k, v in status.tracking_error_rms.items()) or "—")]
+    if status.feeder is not None:
+        f = status.feeder
+        rows.append(("feeder", f"phase {f.phase}  cart_gripper {f.cart_gripper}  forward_gripper {f.forward_gripper}"
+                               f"  cart {_fmt(f.cart_mm, ' mm', 1)}"))
+    return rows
 
 
 def _link_panel(snapshot: Snapshot, width: int):
@@ -219,32 +222,29 @@ def _link_panel(snapshot: Snapshot, width: int):
         table.add_column(col, no_wrap=col != "impairment", overflow="ellipsis")
     for receiver, direction in (("follower", "m→f" if not wide else "master→follower"),
                                 ("master", "f→m" if not wide else "follower→master")):
-        status = snapshot.status.get(receiver, {})
-        if not status:
+        status = snapshot.status.get(receiver)
+        if status is None:
             table.add_row(direction, "—", "no data", *[""] * (len(columns) - 3))
             continue
-        for name, s in (status.get("link") or {}).items():
-            row = [direction, name.split("/")[-1], _fmt(s.get("rate_hz"), "", 0),
-                   f"{100 * s.get('loss', 0):.1f}%", _fmt(s.get("jitter_ms"), "", 3)]
+        for name, s in status.link.items():
+            row = [direction, name.split("/")[-1], _fmt(s.rate_hz, "", 0), f"{100 * s.loss:.1f}%",
+                   _fmt(s.jitter_ms, "", 3)]
             if wide:
-                row += [_fmt(s.get("duplicates")), _fmt(s.get("reordered")), s.get("impairment", "")]
+                row += [_fmt(s.duplicates), _fmt(s.reordered), s.impairment]
             table.add_row(*row)
     rows = Table.grid(padding=(0, 1))
     rows.add_column(style="dim", no_wrap=True)
     rows.add_column()
-    m_rtt = (snapshot.status.get("master", {}).get("rtt_ms") or {})
-    f_rtt = (snapshot.status.get("follower", {}).get("rtt_ms") or {})
-    rows.add_row("RTT (master)", f"p50 {_fmt(m_rtt.get('p50'), ' ms', 2)}  p95 {_fmt(m_rtt.get('p95'), ' ms', 2)}"
-                                 f"  max {_fmt(m_rtt.get('max'), ' ms', 2)}")
-    rows.add_row("RTT (follower)", f"p50 {_fmt(f_rtt.get('p50'), ' ms', 2)}  p95 {_fmt(f_rtt.get('p95'), ' ms', 2)}")
+    none = RttStatus()
+    m_rtt = snapshot.status["master"].rtt_ms if "master" in snapshot.status else none
+    f_rtt = snapshot.status["follower"].rtt_ms if "follower" in snapshot.status else none
+    rows.add_row("RTT (master)", f"p50 {_fmt(m_rtt.p50, ' ms', 2)}  p95 {_fmt(m_rtt.p95, ' ms', 2)}"
+                                 f"  max {_fmt(m_rtt.max, ' ms', 2)}")
+    rows.add_row("RTT (follower)", f"p50 {_fmt(f_rtt.p50, ' ms', 2)}  p95 {_fmt(f_rtt.p95, ' ms', 2)}")
     spark_width = max(10, min(60, width - 30))
     rows.add_row("RTT p50", sparkline(snapshot.rtt_history, spark_width) or "no data")
     rows.add_row("track |ΔT|", sparkline(snapshot.error_history, spark_width) or "no data")
-    drops = {}
-    for site in SITES:
-        s = snapshot.status.get(site, {})
-        for reason, n in {**(s.get("dropped") or {}), **(s.get("link_dropped") or {})}.items():
-            drops[f"{site}:{reason}"] = n
+    drops = {f"{site}:{reason}": n for site, s in snapshot.status.items() for reason, n in _drops(s).items()}
     rows.add_row("drops", "  ".join(f"{k} {v}" for k, v in sorted(drops.items())) or "none")
     from rich.console import Group
 
@@ -280,7 +280,7 @@ def render(snapshot: Snapshot, width: int = 120):
     else:
         header.append(f"  {snapshot.elapsed_s:6.1f} s")
     narrow = width < 100
-    panels = [_site_panel(site, snapshot.status.get(site, {}), snapshot.age_s.get(site), narrow) for site in SITES]
+    panels = [_site_panel(site, snapshot.status.get(site), snapshot.age_s.get(site), narrow) for site in SITES]
     if narrow:
         sites = Group(*panels)
     else:

@@ -11,6 +11,7 @@ import pytest
 
 from telecath.core.joints import Joints
 from telecath.core.messages import Heartbeat, MasterCommand, encode
+from telecath.core.status import FollowerStatus, MasterStatus
 from tests.conftest import SiteProcess, last_json_line, run_cli
 from transport.session import TransportConfig, open_session
 
@@ -209,7 +210,7 @@ def test_one_wildcard_status_query_answers_for_both_sites(endpoint):
         for _ in range(10):  # now every single query must carry both replies
             observer.latest = {}
             assert set(observer.poll()) == {"master", "follower"}
-        assert latest["master"]["site"] == "master" and latest["follower"]["site"] == "follower"
+        assert isinstance(latest["master"], MasterStatus) and isinstance(latest["follower"], FollowerStatus)
     finally:
         if observer is not None:
             observer.close()

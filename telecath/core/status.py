@@ -1,0 +1,219 @@
+"""Typed status snapshots of the sites (the ``status`` queryable answers their JSON) and the
+summaries a site writes when it stops (``--summary``, ``--json``).
+
+``site`` tags the union (``"master"`` or ``"follower"``). Joint values are named objects
+(``{"T_mm": …, "R_deg": …, "B_deg": …}``), so the JSON reads on its own. Versioned by
+``status_version``; evolve as the wire messages do (append fields with defaults). See
+docs/protocol.md.
+"""
+
+from __future__ import annotations
+
+import msgspec
+
+from telecath.core.joints import Forces, Joints
+
+STATUS_VERSION = 1
+
+
+class NamedJoints(msgspec.Struct, frozen=True):
+    """Joint values in interface units, by name (T mm, R deg, B deg)."""
+
+    T_mm: float = 0.0
+    R_deg: float = 0.0
+    B_deg: float = 0.0
+
+    @classmethod
+    def of(cls, q: Joints) -> "NamedJoints":
+        return cls(q.T_mm, q.R_deg, q.B_deg)
+
+
+class NamedForces(msgspec.Struct, frozen=True):
+    """Forces by name (T N, R mN·m, B mN·m)."""
+
+    T_n: float = 0.0
+    R_mnm: float = 0.0
+    B_mnm: float = 0.0
+
+    @classmethod
+    def of(cls, f: Forces) -> "NamedForces":
+        return cls(f.T_n, f.R_mnm, f.B_mnm)
+
+
+class LoopStatus(msgspec.Struct, frozen=True):
+    """The fixed-rate loop (:meth:`telecath.core.loop.LoopTimer.summary`): rate, overruns, period jitter (µs)."""
+
+    rate_hz_target: float = 0.0
+    loop_hz: float = 0.0
+    ticks: int = 0
+    overruns: int = 0
+    period_jitter_p50_us: float | None = None
+    period_jitter_p99_us: float | None = None
+    period_jitter_max_us: float | None = None
+
+
+class StreamStatus(msgspec.Struct):
+    """One received stream's link statistics (transport/stats.py) and the impairment applied to it."""
+
+    received: int = 0
+    expected: int = 0
+    loss: float = 0.0
+    duplicates: int = 0
+    reordered: int = 0
+    jitter_ms: float = 0.0
+    rate_hz: float = 0.0
+    impairment: str = "none"  # transport.impairment.ImpairmentSpec.describe()
+    impairment_dropped: int = 0
+
+
+class RttStatus(msgspec.Struct, frozen=True):
+    """Heartbeat round trips over the recent window (ms)."""
+
+    p50: float | None = None
+    p95: float | None = None
+    max: float | None = None
+    n: int = 0
+
+
+class FeederStatus(msgspec.Struct):
+    """The feeder right now (follower_site/mechanism_device.py)."""
+
+    phase: str
+    cart_gripper: str
+    forward_gripper: str
+    cart_mm: float
+    feeder_R_deg: float
+    strain_mm: float = 0.0
+    rotation_desync_deg: float = 0.0
+    strokes: int = 0
+    regrips: int = 0
+    homing: str = ""
+    faults: list[str] = []
+
+
+class TipStatus(msgspec.Struct):
+    """The simulated catheter tip (follower_site/catheter_sim.py): world position (cm), bending angle."""
+
+    position_cm: tuple[float, float, float]
+    tip_angle_deg: float = 0.0
+    rate_hz: float = 0.0
+
+
+class SiteStatus(msgspec.Struct, kw_only=True, tag_field="site"):
+    """What every site reports: its mode (and since when, why), loop and link."""
+
+    session: str
+    t: float  # the site's monotonic clock (s)
+    mode: str
+    mode_since: float = 0.0
+    mode_reason: str = ""
+    engage_epoch: int = 0
+    loop: LoopStatus = LoopStatus()
+    link: dict[str, StreamStatus] = {}  # "<peer site>/<stream>" -> statistics
+    rtt_ms: RttStatus = RttStatus()
+    link_dropped: dict[str, int] = {}  # "<stream>:<reason>" -> count (decode errors, full mailboxes)
+    status_version: int = STATUS_VERSION
+
+
+class FollowerStatus(SiteStatus, tag="follower"):
+    bound_session_id: str | None = None
+    measured: NamedJoints = NamedJoints()
+    commanded: NamedJoints = NamedJoints()
+    force: NamedForces = NamedForces()
+    hold_since: float | None = None
+    hold_reason: str | None = None
+    holds: int = 0
+    faults: list[str] = []
+    feeder: FeederStatus | None = None
+    tip: TipStatus | None = None
+    dropped: dict[str, int] = {}  # command drop reason -> count (follower_site/safety.py)
+    accepted: int = 0
+    tracking_error_rms: dict[str, float | None] = {}  # per DOF name, interface units
+
+
+class MasterStatus(SiteStatus, tag="master"):
+    session_id: str = ""
+    handle: NamedJoints = NamedJoints()
+    setpoint: NamedJoints = NamedJoints()
+    follower_measured: NamedJoints | None = None
+    follower_mode: str | None = None
+    force: NamedForces | None = None
+    feedback_age_s: float | None = None
+    seq: int = 0
+
+
+class HoldEvent(msgspec.Struct):
+    t: float
+    reason: str
+    at: NamedJoints
+
+
+class EngageEvent(msgspec.Struct):
+    t: float
+    event: str
+    epoch: int
+
+
+class FeederTotals(msgspec.Struct):
+    """A run's feeder totals (follower_site/mechanism_device.py ``feeder_summary``)."""
+
+    strokes: int = 0
+    regrips: int = 0
+    min_grippers_closed: int | None = None
+    max_shaft_strain_mm: float = 0.0
+    max_rotation_desync_deg: float = 0.0
+    faults: list[dict[str, object]] = []  # {t, fault, phase}
+    phase: str = ""
+    stroke_mm: float = 0.0
+    limits: dict[str, float] = {}
+
+
+class FollowerSummary(FollowerStatus, tag="follower"):
+    """The follower's last status plus its run totals."""
+
+    hold_events: list[HoldEvent] = []  # the newest ones (``holds`` counts them all)
+    max_move_in_hold: NamedJoints = NamedJoints()
+    feeder_totals: FeederTotals | None = None
+    catheter: dict[str, object] | None = None
+    apply_times: list[tuple[int, float]] | None = None
+
+
+class MasterSummary(MasterStatus, tag="master"):
+    """The master's last status plus its run's engage events."""
+
+    engage_events: list[EngageEvent] = []
+    step_events: list[dict[str, float]] | None = None
+    feedback_seen_at: list[tuple[int, float]] | None = None
+
+
+AnyStatus = MasterStatus | FollowerStatus
+_status_decoder = msgspec.json.Decoder(AnyStatus)
+
+
+def decode_status(payload: bytes | str) -> MasterStatus | FollowerStatus:
+    """A status reply's JSON as its typed struct; raises ``msgspec.DecodeError``/``ValidationError``."""
+    return _status_decoder.decode(payload)
+
+
+def load_summary(path, kind: type[FollowerSummary] | type[MasterSummary]):
+    """A site's ``--summary`` file as its typed struct, or None when it is missing or unreadable."""
+    try:
+        with open(path, "rb") as fh:
+            return msgspec.json.decode(fh.read(), type=kind)
+    except (FileNotFoundError, msgspec.DecodeError, msgspec.ValidationError):
+        return None
+
+
+def _builtin(value):
+    """numpy scalars (``item``) and arrays (``tolist``) in summaries become plain JSON values."""
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    raise NotImplementedError(f"not JSON serializable: {type(value).__name__}")
+
+
+_json_encoder = msgspec.json.Encoder(enc_hook=_builtin)
+
+
+def encode_json(value) -> bytes:
+    """A status or summary as JSON (numpy values inside a summary's dicts included)."""
+    return _json_encoder.encode(value)
