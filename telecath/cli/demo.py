@@ -24,7 +24,7 @@ from telecath.core.errors import UserError
 from telecath.core.status import (AnyStatus, FollowerStatus, FollowerSummary, LoopStatus, MasterStatus, MasterSummary,
                                   RttStatus, load_summary)
 from telecath.core.units import parse_duration
-from telecath.experiments.supervisor import SiteChild
+from telecath.experiments.supervisor import SitePair
 from transport.flags import (
     add_impairment_arguments,
     add_rate_argument,
@@ -37,7 +37,6 @@ from transport.flags import (
 
 FAULT_KINDS = ("kill-master", "kill-follower", "freeze-master")
 _FAULT = re.compile(r"^(?P<kind>[a-z-]+)@(?P<at>.+)$")
-READY_TIMEOUT_S = 20.0
 
 
 @dataclass(frozen=True)
@@ -75,9 +74,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_impairment_arguments(parser)
 
 
-_Child = SiteChild  # the site-process helper now lives in telecath.experiments.supervisor
-
-
 def run(args: argparse.Namespace) -> int:
     session = session_from_args(args)
     from sim.scripted import motion_by_name
@@ -102,70 +98,24 @@ def run(args: argparse.Namespace) -> int:
     log_dir = Path(args.keep_logs) if args.keep_logs else Path(tempfile.mkdtemp(prefix="telecath-demo-"))
     log_dir.mkdir(parents=True, exist_ok=True)
 
-    common = [sys.executable, "-m", "telecath.cli"]
-    shared = ["--session", session, "--rate", str(rate), "--events", *impairment_argv(args)]
-    follower = _Child("follower", [*common, "follower", *shared, "--listen", endpoint, "--watchdog", args.watchdog,
-                                   "--summary", str(log_dir / "follower.json"),
-                                   *(["--stroke-mm", args.stroke_mm] if args.stroke_mm else [])], log_dir)
-    master = None
+    shared = ["--session", session, "--rate", str(rate), *impairment_argv(args)]
     observer = None
     t_fault: dict[str, float] = {}
-    try:
-        follower.wait_ready(READY_TIMEOUT_S)
-        master = _Child("master", [*common, "master", *shared, "--connect", endpoint, "--duration", str(duration),
-                                   "--operator", args.operator, "--summary", str(log_dir / "master.json")], log_dir)
-        master.wait_ready(READY_TIMEOUT_S)
-        t_start = time.monotonic()
-        from telecath.observe.observer import Observer
-
-        observer = Observer(session, endpoint, query_timeout_s=0.3)
-        runner = None
-        if not args.headless:
-            from telecath.observe.dashboard import DashboardModel, DashboardRunner
-
-            model = DashboardModel(session, t_start, title="telecath demo")
-            runner = DashboardRunner(observer, model, refresh_hz=4.0, screen=args.dashboard)
-            runner.start()
-        pending = list(faults)
-        next_progress = 0.0
+    last_status: dict = {}
+    with SitePair(log_dir, shared, endpoint) as sites:
         try:
-            while True:
-                elapsed = time.monotonic() - t_start
-                master_done = master.proc.poll() is not None or "freeze-master" in t_fault
-                if elapsed >= duration and master_done:
-                    break
-                while pending and elapsed >= pending[0].at_s:
-                    fault = pending.pop(0)
-                    t_fault[fault.kind] = _inject(fault, master, follower)
-                if follower.proc.poll() is not None and "kill-follower" not in t_fault:
-                    raise UserError(f"follower site stopped unexpectedly: {follower.last_error()}")
-                if master.proc.poll() not in (None, 0) and "kill-master" not in t_fault:
-                    raise UserError(f"master site stopped unexpectedly: {master.last_error()}")
-                if elapsed > duration + 15:
-                    raise UserError("master site did not finish in time")
-                if runner is not None:
-                    with runner.lock:
-                        model.progress = (min(elapsed, duration), duration)
-                elif elapsed >= next_progress:
-                    next_progress += 1.0
-                    observer.poll()
-                    _progress(observer.latest, elapsed, duration)
-                observer.wait_next(0.05 if pending else 0.25)
+            sites.start_follower("--watchdog", args.watchdog, "--summary", str(log_dir / "follower.json"),
+                                 *(["--stroke-mm", args.stroke_mm] if args.stroke_mm else []))
+            sites.start_master("--duration", str(duration), "--operator", args.operator,
+                               "--summary", str(log_dir / "master.json"))
+            from telecath.observe.observer import Observer
+
+            observer = Observer(session, endpoint, query_timeout_s=0.3)
+            _watch(args, sites, observer, faults, t_fault, duration)
         finally:
-            if runner is not None:
-                runner.stop()
-        observer.poll()
-        if "freeze-master" in t_fault and master.proc.poll() is None:
-            master.proc.kill()  # a frozen process cannot write its summary; its last status stands in
-        if master.proc.poll() is None:
-            master.proc.wait(timeout=15)
-    finally:
-        last_status = observer.latest if observer else {}
-        if observer is not None:
-            observer.close()
-        for child in (master, follower):
-            if child is not None:
-                child.stop()
+            last_status = observer.latest if observer else {}
+            if observer is not None:
+                observer.close()
     summary = _summarize(log_dir, last_status, t_fault, duration, profile.to_dict(), session, endpoint)
     if not args.json:
         _print_human(summary)
@@ -174,8 +124,52 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _inject(fault: Fault, master: _Child, follower: _Child) -> float:
-    target = master if fault.kind.endswith("master") else follower
+def _watch(args: argparse.Namespace, sites: SitePair, observer, faults: list[Fault], t_fault: dict[str, float],
+           duration: float) -> None:
+    """Inject the faults on time and show progress until the master's run is over."""
+    master = sites.master
+    t_start = time.monotonic()
+    runner = None
+    if not args.headless:
+        from telecath.observe.dashboard import DashboardModel, DashboardRunner
+
+        model = DashboardModel(observer.session, t_start, title="telecath demo")
+        runner = DashboardRunner(observer, model, refresh_hz=4.0, screen=args.dashboard)
+        runner.start()
+    pending = list(faults)
+    next_progress = 0.0
+    try:
+        while True:
+            elapsed = time.monotonic() - t_start
+            master_done = master.proc.poll() is not None or "freeze-master" in t_fault
+            if elapsed >= duration and master_done:
+                break
+            while pending and elapsed >= pending[0].at_s:
+                fault = pending.pop(0)
+                t_fault[fault.kind] = _inject(fault, sites)
+            sites.check_running(frozenset(k.split("-")[1] for k in t_fault if k.startswith("kill")))
+            if elapsed > duration + 15:
+                raise UserError("master site did not finish in time")
+            if runner is not None:
+                with runner.lock:
+                    model.progress = (min(elapsed, duration), duration)
+            elif elapsed >= next_progress:
+                next_progress += 1.0
+                observer.poll()
+                _progress(observer.latest, elapsed, duration)
+            observer.wait_next(0.05 if pending else 0.25)
+    finally:
+        if runner is not None:
+            runner.stop()
+    observer.poll()
+    if "freeze-master" in t_fault and master.proc.poll() is None:
+        master.proc.kill()  # a frozen process cannot write its summary; its last status stands in
+    if master.proc.poll() is None:
+        master.proc.wait(timeout=15)
+
+
+def _inject(fault: Fault, sites: SitePair) -> float:
+    target = sites.master if fault.kind.endswith("master") else sites.follower
     t = time.monotonic()
     if fault.kind.startswith("kill"):
         target.proc.send_signal(signal.SIGKILL)

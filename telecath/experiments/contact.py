@@ -13,9 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 import tempfile
-import time
 from pathlib import Path
 
 from sim.tissue import parse_wall_position, parse_wall_stiffness
@@ -23,7 +21,7 @@ from telecath.core.coupling import COUPLING_KINDS
 from telecath.core.errors import UserError
 from telecath.core.status import FollowerSummary, load_summary
 from telecath.core.units import parse_duration
-from telecath.experiments.supervisor import SiteChild
+from telecath.experiments.supervisor import SitePair
 from transport.flags import (
     add_impairment_arguments,
     add_rate_argument,
@@ -34,8 +32,6 @@ from transport.flags import (
     session_from_args,
     stderr_progress,
 )
-
-READY_TIMEOUT_S = 20.0
 
 # The verdict (docs/coupling.md): while the hand holds still, the follower's oscillation in
 # the late window must either be small (below STABLE_AMPLITUDE_MM RMS, i.e. 0.1 N RMS at
@@ -65,8 +61,8 @@ def add_contact_arguments(parser: argparse.ArgumentParser) -> None:
                         help="follower: drop commands older than this relative to the freshest (default: the "
                              "watchdog plus 6 x the largest --jitter, so jitter alone drops nothing)")
     parser.add_argument("--lockstep", action="store_true",
-                        help="run both sites' haptic parts in this process on one simulated clock (telecath.experiments.lockstep): "
-                             "deterministic, about 2 s; no Zenoh, no safety gate, no OS scheduling")
+                        help="run both sites' shipped cores in this process on one simulated clock "
+                             "(telecath.experiments.lockstep): deterministic, a few seconds; no Zenoh, no OS scheduling")
     add_rate_argument(parser)
     add_impairment_arguments(parser)
 
@@ -92,40 +88,17 @@ def run_contact(args: argparse.Namespace) -> int:
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     log_dir = Path(args.keep_logs) if args.keep_logs else Path(tempfile.mkdtemp(prefix="telecath-contact-"))
     log_dir.mkdir(parents=True, exist_ok=True)
-    common = [sys.executable, "-m", "telecath.cli"]
-    shared = ["--session", session, "--rate", str(rate), "--events", "--coupling", args.coupling,
-              *impairment_argv(args)]
-    follower = SiteChild("follower", [*common, "follower", *shared, "--listen", endpoint,
-                                      "--wall-stiffness", repr(stiffness), "--wall-position", repr(wall),
-                                      "--watchdog", f"{watchdog * 1e3:g}ms", "--max-age", f"{max_age * 1e3:g}ms",
-                                      "--trace", str(log_dir / "follower.npz"),
-                                      "--summary", str(log_dir / "follower.json")], log_dir)
-    master = None
-    try:
-        follower.wait_ready(READY_TIMEOUT_S)
-        master = SiteChild("master", [*common, "master", *shared, "--connect", endpoint, "--duration", str(duration),
-                                      "--hand", "contact", "--contact-at", repr(wall),
-                                      "--trace", str(log_dir / "master.npz"),
-                                      "--summary", str(log_dir / "master.json")], log_dir)
-        master.wait_ready(READY_TIMEOUT_S)
-        started = time.monotonic()
-        deadline = started + duration + 20.0
+    shared = ["--session", session, "--rate", str(rate), "--coupling", args.coupling, *impairment_argv(args)]
+    with SitePair(log_dir, shared, endpoint) as sites:
+        sites.start_follower("--wall-stiffness", repr(stiffness), "--wall-position", repr(wall),
+                             "--watchdog", f"{watchdog * 1e3:g}ms", "--max-age", f"{max_age * 1e3:g}ms",
+                             "--trace", str(log_dir / "follower.npz"), "--summary", str(log_dir / "follower.json"))
+        sites.start_master("--duration", str(duration), "--hand", "contact", "--contact-at", repr(wall),
+                           "--trace", str(log_dir / "master.npz"), "--summary", str(log_dir / "master.json"))
         with stderr_progress() as progress:
             task = progress.add_task(f"contact, {args.coupling}", total=duration)
-            while master.proc.poll() is None:
-                if follower.proc.poll() is not None:
-                    raise UserError(f"follower site stopped unexpectedly: {follower.last_error()}")
-                if time.monotonic() > deadline:
-                    raise UserError("master site did not finish in time")
-                progress.update(task, completed=min(duration, time.monotonic() - started))
-                time.sleep(0.2)
+            sites.wait_master(duration, "contact", lambda elapsed: progress.update(task, completed=elapsed))
             progress.update(task, completed=duration)
-        if master.proc.returncode != 0:
-            raise UserError(f"master site failed: {master.last_error()}")
-    finally:
-        for child in (master, follower):
-            if child is not None:
-                child.stop()
     delay = {d: profile.default[d].delay_s for d in ("master_to_follower", "follower_to_master")}
     result = analyze_contact(log_dir, wall_mm=wall, delay_m2f_s=delay["master_to_follower"])
     result["mode"] = "processes"

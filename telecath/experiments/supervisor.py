@@ -2,7 +2,8 @@
 
 A :class:`SiteChild` runs ``telecath master|follower --events ...``, reads the JSON event
 lines of its stdout on a thread, waits for its ``ready`` event and stops it with SIGTERM
-(then SIGKILL) so it writes its summary.
+(then SIGKILL) so it writes its summary. :class:`SitePair` is the one supervisor of a
+follower and a master that the demo and both experiments use.
 """
 
 from __future__ import annotations
@@ -11,7 +12,9 @@ import json
 import os
 import signal
 import subprocess
+import sys
 import threading
+import time
 from pathlib import Path
 
 from telecath.core.errors import UserError
@@ -73,3 +76,71 @@ class SiteChild:
                 self.proc.wait()
         self._reader.join(timeout=2.0)
         self._stderr.close()
+
+
+READY_TIMEOUT_S = 30.0  # a site's start-up: Python, numpy and scipy imports, homing the simulated feeder
+SITE_COMMAND = [sys.executable, "-m", "telecath.cli"]
+
+
+class SitePair:
+    """A follower and a master as child processes (``telecath follower|master --events``) on one loopback
+    endpoint: started in that order, each waited for until 'ready', watched while the run lasts and
+    stopped (SIGTERM, then SIGKILL) when the ``with`` block ends, whatever happened.
+
+    ``shared``: flags both sites get (session, rate, impairment); the follower listens on
+    ``endpoint`` and the master connects to it."""
+
+    def __init__(self, log_dir: Path, shared: list[str], endpoint: str, ready_timeout_s: float = READY_TIMEOUT_S):
+        self.log_dir = log_dir
+        self.shared = list(shared)
+        self.endpoint = endpoint
+        self.ready_timeout_s = ready_timeout_s
+        self.follower: SiteChild | None = None
+        self.master: SiteChild | None = None
+
+    def start_follower(self, *flags: str) -> SiteChild:
+        return self._start("follower", "--listen", flags)
+
+    def start_master(self, *flags: str) -> SiteChild:
+        return self._start("master", "--connect", flags)
+
+    def _start(self, site: str, link_flag: str, flags) -> SiteChild:
+        child = SiteChild(site, [*SITE_COMMAND, site, "--events", *self.shared, link_flag, self.endpoint, *flags],
+                          self.log_dir)
+        setattr(self, site, child)  # stopped on exit even when it never became ready
+        child.wait_ready(self.ready_timeout_s)
+        return child
+
+    def check_running(self, ended_on_purpose: frozenset[str] = frozenset()) -> None:
+        """Raise (with its last error line) when a site ended that was meant to run; a master that
+        finished with exit code 0 is fine."""
+        f, m = self.follower, self.master
+        if f is not None and f.proc.poll() is not None and "follower" not in ended_on_purpose:
+            raise UserError(f"follower site stopped unexpectedly: {f.last_error()}")
+        if m is not None and m.proc.poll() not in (None, 0) and "master" not in ended_on_purpose:
+            raise UserError(f"master site failed: {m.last_error()}")
+
+    def wait_master(self, duration_s: float, what: str, on_progress=None, grace_s: float = 20.0,
+                    poll_s: float = 0.2) -> None:
+        """Wait for the master to finish its ``--duration`` (``on_progress(elapsed_s)`` meanwhile)."""
+        started = time.monotonic()
+        deadline = started + duration_s + grace_s
+        while self.master.proc.poll() is None:
+            self.check_running()
+            if time.monotonic() > deadline:
+                raise UserError(f"{what}: the master site did not finish in time")
+            if on_progress is not None:
+                on_progress(min(duration_s, time.monotonic() - started))
+            try:
+                self.master.proc.wait(timeout=poll_s)
+            except subprocess.TimeoutExpired:
+                pass
+        self.check_running()
+
+    def __enter__(self) -> "SitePair":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for child in (self.master, self.follower):
+            if child is not None:
+                child.stop()
