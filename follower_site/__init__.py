@@ -1,1 +1,2 @@
-"""The follower site: handler and feeder drives, safety (watchdog, limits), the follower loop."""
+"""The follower site: the core (command gate, modes, HOLD, haptic port), handler and feeder drives,
+the grip-insert-release sequencer, simulated board and devices, the catheter model, the site adapter."""

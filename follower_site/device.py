@@ -1,7 +1,11 @@
-"""The follower's device interface. Sim and serial implementations live side by side."""
+"""The follower's device interfaces: the robot as the control loop sees it, its board, and what a
+mechanism device reports. Implementations live beside them: sim_device.py (lag follower),
+mechanism_device.py over mcu_sim.py (simulated board and plant)."""
 
 from __future__ import annotations
 
+import enum
+from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 from telecath.core.joints import Forces, Joints
@@ -37,25 +41,21 @@ class FollowerDevice(Protocol):
         """Release the device."""
 
 
-# --------------------------------------------------------------------------- follower mechanisms (issue 4)
+# --------------------------------------------------------------------------- follower mechanisms
 # The handler + feeder as the follower's microcontroller exposes them, and what a mechanism device
-# reports beyond the FollowerDevice protocol. Implementations: follower_site/mcu_sim.py (simulated
-# board and plant); a serial link to the Arduino Due would implement FollowerMcu the same way.
-
-import enum as _enum  # noqa: E402  (kept next to the types that use it)
-from dataclasses import dataclass as _dataclass  # noqa: E402
+# reports beyond the FollowerDevice protocol.
 
 SWITCHES: tuple[str, ...] = ("handler_rear", "handler_front", "cart_rear", "cart_front")
 
 
-class GripState(str, _enum.Enum):
+class GripState(str, enum.Enum):
     OPEN = "OPEN"  # confirmed open
     CLOSING = "CLOSING"
     CLOSED = "CLOSED"  # confirmed closed: holding the shaft
     OPENING = "OPENING"
 
 
-class HomingPhase(str, _enum.Enum):
+class HomingPhase(str, enum.Enum):
     NOT_HOMED = "NOT_HOMED"
     RELEASE = "RELEASE"  # open both grippers: the shaft is loose while the axes search
     SEEK_SWITCHES = "SEEK_SWITCHES"  # handler and cart back onto their rear switches
@@ -67,7 +67,7 @@ class HomingPhase(str, _enum.Enum):
     FAILED = "FAILED"
 
 
-@_dataclass(frozen=True)
+@dataclass(frozen=True)
 class McuReading:
     """What the follower's board reports (calibrated joint units once homed).
 

@@ -2,7 +2,7 @@
 per motor with a safe velocity range; limit switches on the handler rail; infrared proximity
 sensors for the rotational zero of handler and feeder).
 
-What a serial link to the real board would carry is the :class:`~follower_site.device.FollowerMcu`
+What the host exchanges with the board is the :class:`~follower_site.device.FollowerMcu`
 interface: position targets with velocity/acceleration feed-forward for the five drives, two
 gripper commands, a homing request, and back encoder readings, gripper states, switches and
 sensors. Everything else here (true positions, the shaft's strain, fault injection) is the

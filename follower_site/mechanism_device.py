@@ -117,7 +117,7 @@ class MechanismFollowerDevice:
 
     def servo_jp(self, setpoint: Joints) -> None:
         if self._state is not None and self._state.phase != seq.Phase.HOLD:
-            self._target = seq._clamp(setpoint, self.config.limits)
+            self._target = self.config.limits.clamp(setpoint)
 
     def hold(self) -> None:
         if self._state is None:

@@ -409,12 +409,6 @@ def _check(s: SequencerState, r: McuReading, cfg: SequencerConfig) -> str | None
     return None
 
 
-def _clamp(q: Joints, limits: JointLimits) -> Joints:
-    lo, hi = limits.lower, limits.upper
-    return Joints(min(max(q.T_mm, lo.T_mm), hi.T_mm), min(max(q.R_deg, lo.R_deg), hi.R_deg),
-                  min(max(q.B_deg, lo.B_deg), hi.B_deg))
-
-
 # --------------------------------------------------------------------------- public API
 def initial_state(reading: McuReading, cfg: SequencerConfig) -> SequencerState:
     """Start at rest where the mechanism is; HOLD (fault ``not_loaded``) unless the forward gripper holds."""
@@ -453,7 +447,7 @@ def step(s: SequencerState, r: McuReading, target: Joints, cfg: SequencerConfig)
                      B=coast(s.B, dt, cfg.extrapolation_s, a.B_deg),
                      cart=coast(s.cart, dt, cfg.extrapolation_s, cfg.cart_accel))
         dt = cfg.extrapolation_s
-    target = _clamp(target, cfg.limits)
+    target = cfg.limits.clamp(target)
     s = _update_anchors(s, r)
     strain = strain_estimate(s, r)
     twist = r.position[HANDLER_R] - r.position[FEEDER_R]

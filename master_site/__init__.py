@@ -1,1 +1,1 @@
-"""The master site: device interface, sim and serial devices, clutch/indexing, the master loop."""
+"""The master site: the core (modes, indexing, coupling port), device interface and simulated devices, mapping, the site adapter."""

@@ -1,4 +1,5 @@
-"""The master's device interface. Sim and serial implementations live side by side."""
+"""The master's device interface. Implementations live beside it: sim_device.py (a scripted
+operator) and haptic_device.py (the simulated physical master held by an impedance hand)."""
 
 from __future__ import annotations
 

@@ -95,6 +95,7 @@ class JointLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         return None
 
     def clamp(self, q: Joints) -> Joints:
-        return Joints.of(
-            min(max(v, lo), hi) for v, lo, hi in zip(q.as_tuple(), self.lower.as_tuple(), self.upper.as_tuple())
-        )
+        """``q`` limited to the range per DOF (unrolled: it runs per tick)."""
+        lo, hi = self.lower, self.upper
+        return Joints(min(max(q.T_mm, lo.T_mm), hi.T_mm), min(max(q.R_deg, lo.R_deg), hi.R_deg),
+                      min(max(q.B_deg, lo.B_deg), hi.B_deg))
