@@ -64,7 +64,7 @@ class FollowerHaptics:
         """servo_response: the largest fraction of its setpoint error the device's servo closes in
         one tick, or a function of the tick's length in s giving it (``LagFollowerDevice.step_fraction``);
         1 (the default) for a servo that may reach its setpoint within a tick. See
-        :func:`telecath.core.coupling.follower_step`."""
+        :meth:`telecath.core.coupling.CouplingLaw.follower_step`."""
         self._response = servo_response if callable(servo_response) else (lambda _dt, r=servo_response: r)
         r = self._response(1.0 / rate_hz)
         if not 0.0 < r <= 1.0:

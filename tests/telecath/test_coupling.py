@@ -1,5 +1,8 @@
-"""Energy bookkeeping of the coupling laws, and passivity under random delay and loss."""
+"""Energy bookkeeping of the coupling laws, passivity under random delay and loss, and the laws'
+protocol and registry."""
 
+import inspect
+import itertools
 import math
 import random
 from dataclasses import replace
@@ -9,18 +12,30 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from telecath.core.coupling import (
+    COUPLING_KINDS,
+    COUPLING_LAWS,
     DEFAULT_PARAMS,
     CouplingKind,
+    CouplingLaw,
+    DirectCoupling,
+    DirectParams,
     DofParams,
+    FollowerCoupling,
+    MasterCoupling,
     PortPacket,
     PortState,
-    follower_step,
-    master_step,
+    TdpaCoupling,
+    TdpaParams,
+    WaveCoupling,
+    WaveParams,
+    coupling_law,
     tank_size,
 )
 
 DT = 1e-3
-P = DEFAULT_PARAMS[0]
+P = DEFAULT_PARAMS[0]  # translation
+WAVE = WaveCoupling(P.wave)
+TDPA = TdpaCoupling(P.tdpa)
 
 
 def run_two_port(kind, velocities, delays_m2f, delays_f2m, wall=0.002, k=1000.0, servo_lag_ticks=None,
@@ -41,13 +56,14 @@ def run_two_port(kind, velocities, delays_m2f, delays_f2m, wall=0.002, k=1000.0,
     x_ref = 0.0
     x_f = 0.0
     history = []
+    law = coupling_law(kind, P)
     for n, v in enumerate(velocities):
         incoming_m = to_m.pop(n, [None])[-1]
         if incoming_m is not None:
             f_heard, pkt_m = incoming_m
         else:
             pkt_m = None
-        m, force, out_m = master_step(kind, P, m, v, f_heard, pkt_m, DT)
+        m, _force, out_m = law.master_step(m, v, f_heard, pkt_m, DT)
         x_m += v * DT
         d = delays_m2f[n % len(delays_m2f)]
         if d is not None:
@@ -63,8 +79,8 @@ def run_two_port(kind, velocities, delays_m2f, delays_f2m, wall=0.002, k=1000.0,
             x_tool += alpha * (x_f - x_tool)
         f_env = -k * (x_tool - wall) if x_tool > wall else 0.0
         f_env -= coulomb * math.tanh((x_tool - x_before) / DT / 1e-3)
-        f, x_f, out_f = follower_step(kind, P, f, x_ref, f_env, pkt_f, DT,
-                                      None if alpha is None else x_tool, 1.0 if alpha is None else alpha)
+        f, x_f, out_f = law.follower_step(f, x_ref, f_env, pkt_f, DT,
+                                          None if alpha is None else x_tool, 1.0 if alpha is None else alpha)
         d = delays_f2m[n % len(delays_f2m)]
         if d is not None:
             to_m.setdefault(n + d, []).append((f_env, out_f))
@@ -79,7 +95,7 @@ def push_and_wiggle(n=3000, seed=0):
 
 def test_cumulative_energies_never_decrease():
     hist = run_two_port(CouplingKind.TDPA, push_and_wiggle(), [50], [50])
-    for a, b in zip(hist, hist[1:]):
+    for a, b in itertools.pairwise(hist):
         for s0, s1 in zip(a, b):
             assert s1.e_in >= s0.e_in and s1.e_out >= s0.e_out
             assert s1.peer_e_in >= s0.peer_e_in and s1.peer_e_out >= s0.peer_e_out
@@ -98,36 +114,42 @@ def test_tdpa_observers_stay_non_negative_where_direct_goes_negative():
 
 
 def test_wave_identity_and_matched_termination():
-    b = P.wave_impedance
-    s, f, pkt = master_step(CouplingKind.WAVE, P, PortState(), 0.01, None, PortPacket(0.3, 0, 0, 10.0), DT)
+    b = P.wave.impedance
+    s, f, pkt = WAVE.master_step(PortState(), 0.01, None, PortPacket(0.3, 0, 0, 10.0), DT)
     # the energy the port booked equals the wave-domain balance (u^2 - w^2)/2 dt
     assert s.e_in - s.e_out == pytest.approx((pkt.wave ** 2 - 0.3 ** 2) / 2 * DT, rel=1e-9, abs=1e-15)
     assert f == pytest.approx(math.sqrt(2 * b) * 0.3 - b * 0.01)
     # matched follower: the returned wave is the measured force over sqrt(2b), whatever arrived
-    _, _, back = follower_step(CouplingKind.WAVE, P, PortState(), 0.0, -0.5, PortPacket(0.2, 0, 0, 10.0), DT)
+    _, _, back = WAVE.follower_step(PortState(), 0.0, -0.5, PortPacket(0.2, 0, 0, 10.0), DT)
     assert back.wave == pytest.approx(-0.5 / math.sqrt(2 * b))
 
 
 def test_wave_hold_never_uses_more_energy_than_the_peer_sent():
     s = PortState()
-    s, _, _ = master_step(CouplingKind.WAVE, P, s, 0.0, None, PortPacket(1.0, 0, 0, 0.5 * 1.0 * DT * 3), DT)
+    s, _, _ = WAVE.master_step(s, 0.0, None, PortPacket(1.0, 0, 0, 0.5 * 1.0 * DT * 3), DT)
     for _ in range(10):  # nothing new arrives: the last wave is held only while the budget lasts
-        s, _, _ = master_step(CouplingKind.WAVE, P, s, 0.0, None, None, DT)
+        s, _, _ = WAVE.master_step(s, 0.0, None, None, DT)
     assert s.wave_used <= s.peer_wave_energy + 1e-15
     assert s.wave_used == pytest.approx(s.peer_wave_energy)
 
 
 def test_old_packets_cannot_lower_what_was_heard():
     s = PortState(peer_e_in=2.0, peer_e_out=1.0, peer_wave_energy=3.0)
-    s2, _, _ = master_step(CouplingKind.TDPA, P, s, 0.0, None, PortPacket(0.0, 1.0, 0.5, 1.0), DT)
+    s2, _, _ = TDPA.master_step(s, 0.0, None, PortPacket(0.0, 1.0, 0.5, 1.0), DT)
     assert (s2.peer_e_in, s2.peer_e_out, s2.peer_wave_energy) == (2.0, 1.0, 3.0)
 
 
 def test_params_are_checked():
-    with pytest.raises(ValueError, match="wave_impedance"):
-        DofParams(wave_impedance=0.0)
+    with pytest.raises(ValueError, match="impedance"):
+        WaveParams(impedance=0.0)
+    with pytest.raises(ValueError, match="drift_cutoff_force"):
+        WaveParams(drift_cutoff_force=-1.0)
     with pytest.raises(ValueError, match="master_damping"):
-        DofParams(master_damping=-1.0)
+        TdpaParams(master_damping=-1.0)
+    with pytest.raises(ValueError, match="tank_rtt"):
+        TdpaParams(tank_rtt=0.0)
+    with pytest.raises(ValueError, match="push_cutoff_force"):
+        TdpaParams(push_cutoff_force=math.nan)
 
 
 delays = st.lists(st.one_of(st.none(), st.integers(min_value=0, max_value=300)), min_size=1, max_size=40)
@@ -150,7 +172,7 @@ def test_tdpa_books_the_power_at_the_tool_not_the_command():
     step would count the servo's own work as energy from the environment. The port books
     f_s times the measured step (force at the step's end), so its net is the environment's
     energy exchange (the mean force over each step: exact for the spring)."""
-    p = replace(P, tank_max=0.0, tank_min=0.0)
+    law = TdpaCoupling(replace(P.tdpa, tank_max=0.0, tank_min=0.0))
     f = PortState(peer_e_in=1.0)  # plenty of budget: the controller stays out of the way
     x_tool, k, wall, alpha = 0.0, 1000.0, 0.0005, 1.0 - math.exp(-1.0 / 20)
     true_in = commanded_in = 0.0
@@ -158,14 +180,14 @@ def test_tdpa_books_the_power_at_the_tool_not_the_command():
     for n in range(4000):
         x_ref = 0.002 * math.sin(2 * math.pi * 1.5 * n * DT) + 0.001
         x_before = x_tool
-        f, x_cmd, _ = follower_step(CouplingKind.TDPA, p, f, x_ref, f_prev, None, DT, x_tool, alpha)
+        f, x_cmd, _ = law.follower_step(f, x_ref, f_prev, None, DT, x_tool, alpha)
         commanded_in += f_prev * (x_cmd - x_cmd_prev)  # the force now times the commanded step
         x_cmd_prev = x_cmd
         x_tool += alpha * (x_cmd - x_tool)
         f_env = -k * (x_tool - wall) if x_tool > wall else 0.0
         true_in += 0.5 * (f_prev + f_env) * (x_tool - x_before)  # exact for the spring
         f_prev = f_env
-    f, _, _ = follower_step(CouplingKind.TDPA, p, f, x_ref, f_prev, None, DT, x_tool, alpha)  # books the last step
+    f, _, _ = law.follower_step(f, x_ref, f_prev, None, DT, x_tool, alpha)  # books the last step
     booked = f.e_in - f.e_out
     assert abs(true_in) < 1e-5  # the spring stores and returns: ~0 J net over whole cycles
     assert booked == pytest.approx(true_in, abs=1e-9)
@@ -190,27 +212,27 @@ def test_tdpa_drift_correction_does_not_push_into_a_wall():
     the follower keeps moving with the master, so the wall's energy can flow back when the
     master retreats. In free space the same drift is corrected."""
     state = PortState(peer_e_in=1.0, x=0.010, x_ref_prev=0.013, x_meas_prev=0.010)
-    s, x, _ = follower_step(CouplingKind.TDPA, P, state, 0.013, -1.0, None, DT, 0.010)
+    _, x, _ = TDPA.follower_step(state, 0.013, -1.0, None, DT, 0.010)
     assert x == pytest.approx(0.010, abs=1e-9)
-    s, x, _ = follower_step(CouplingKind.TDPA, P, state, 0.013, 0.0, None, DT, 0.010)
-    assert x == pytest.approx(0.010 + P.drift_speed_max * DT)
+    _, x, _ = TDPA.follower_step(state, 0.013, 0.0, None, DT, 0.010)
+    assert x == pytest.approx(0.010 + P.tdpa.drift_speed_max * DT)
     # a drift that retreats from the wall is always corrected
     state = replace(state, x_ref_prev=0.008)
-    s, x, _ = follower_step(CouplingKind.TDPA, P, state, 0.008, -1.0, None, DT, 0.010)
-    assert x == pytest.approx(0.010 - P.drift_speed_max * DT)
+    _, x, _ = TDPA.follower_step(state, 0.008, -1.0, None, DT, 0.010)
+    assert x == pytest.approx(0.010 - P.tdpa.drift_speed_max * DT)
 
 
 def test_tank_bound_dissipates_budget_above_it_for_good():
-    p = replace(P, tank_max=1e-4, tank_min=1e-4, master_damping=0.0, force_rate=0.0)
+    law = TdpaCoupling(replace(P.tdpa, tank_max=1e-4, tank_min=1e-4, master_damping=0.0, force_rate=0.0))
     state = PortState(peer_e_in=5e-4)
     # the master's force would hand the operator 1e-3 J this tick; only the tank's 1e-4 J may go
-    s, f, _ = master_step(CouplingKind.TDPA, p, state, -1.0, -1.0, None, DT)
+    s, f, _ = law.master_step(state, -1.0, -1.0, None, DT)
     assert s.burned == pytest.approx(4e-4)
     assert s.e_out == pytest.approx(1e-4)
     assert f * -1.0 * DT == pytest.approx(1e-4)  # the force was scaled to the tank's content
     assert s.observed_split == pytest.approx(0.0, abs=1e-15)
     # new energy from the peer refills the tank only up to its bound; burned never decreases
-    s2, _, _ = master_step(CouplingKind.TDPA, p, s, 0.0, 0.0, PortPacket(0.0, 2e-3, 0.0, 0.0), DT)
+    s2, _, _ = law.master_step(s, 0.0, 0.0, PortPacket(0.0, 2e-3, 0.0, 0.0), DT)
     assert s2.burned >= s.burned
     assert s2.observed_split == pytest.approx(1e-4)
 
@@ -223,11 +245,90 @@ def test_tank_bound_never_costs_passivity():
 
 
 def test_tank_size_falls_with_the_round_trip_time():
-    p = replace(P, tank_max=3e-4, tank_min=3e-5, tank_rtt=0.01)
+    p = replace(P.tdpa, tank_max=3e-4, tank_min=3e-5, tank_rtt=0.01)
     assert tank_size(p, 0.0) == pytest.approx(3e-4)
     assert tank_size(p, 0.01) == pytest.approx(3e-5 + 2.7e-4 / math.e)
     assert tank_size(p, 1.0) == pytest.approx(3e-5)
     assert tank_size(p, None) == pytest.approx(3e-5)  # not measured yet: the cautious size
     assert tank_size(replace(p, tank_max=0.0, tank_min=0.0), 0.0) == 0.0  # unbounded
     with pytest.raises(ValueError, match="tank_min"):
-        DofParams(tank_max=1e-5, tank_min=1e-4)
+        TdpaParams(tank_max=1e-5, tank_min=1e-4)
+
+
+# ---------------------------------------------------------------------------- the protocol and the registry
+LAWS = (DirectCoupling, WaveCoupling, TdpaCoupling)
+
+
+def test_the_registry_has_one_law_per_kind():
+    assert set(COUPLING_LAWS) == set(CouplingKind)
+    assert tuple(k.value for k in COUPLING_LAWS) == COUPLING_KINDS
+    for kind, law in COUPLING_LAWS.items():
+        assert law.kind is kind
+        assert isinstance(coupling_law(kind), law)
+        assert isinstance(coupling_law(kind.value, DEFAULT_PARAMS[0]), law)  # by value, from a DofParams
+    assert {law.params_type for law in LAWS} == {DirectParams, WaveParams, TdpaParams}
+    custom = DofParams(wave=WaveParams(impedance=2.0), tdpa=TdpaParams(master_damping=3.0))
+    for kind, law in COUPLING_LAWS.items():  # a DofParams holds each law's parameters, of the law's type
+        assert isinstance(custom.of(kind), law.params_type)
+        assert coupling_law(kind, custom).params is custom.of(kind)
+
+
+@pytest.mark.parametrize("law", LAWS, ids=lambda law: law.kind.value)
+def test_each_law_satisfies_the_protocol(law):
+    instance = coupling_law(law.kind, DEFAULT_PARAMS[0])
+    assert isinstance(instance, CouplingLaw)
+    assert instance.kind is law.kind
+    assert instance.params is DEFAULT_PARAMS[0].of(law.kind)
+    for name in ("master_step", "follower_step", "follower_reset"):
+        proto = inspect.signature(getattr(CouplingLaw, name))
+        impl = inspect.signature(getattr(law, name))
+        # same parameters, in the same order, with the same defaults (the ports call them positionally)
+        assert [(p.name, p.default) for p in impl.parameters.values()] == \
+            [(p.name, p.default) for p in proto.parameters.values()], name
+    state, force, packet = instance.master_step(PortState(), 0.01, -0.1, PortPacket(0.1, 1e-3, 0.0, 1e-3), DT)
+    assert isinstance(state, PortState) and isinstance(force, float) and isinstance(packet, PortPacket)
+    state = instance.follower_reset(PortState(x=1.0, x_ref_prev=0.5, e_in=2.0), 0.002)
+    assert (state.x, state.x_ref_prev, state.e_in) == (0.002, None, 2.0)  # no jump, energies kept
+    state, x, packet = instance.follower_step(state, 0.003, -0.1, None, DT, 0.002, 0.05, 0.01)
+    assert isinstance(state, PortState) and isinstance(x, float) and isinstance(packet, PortPacket)
+
+
+def test_an_unknown_kind_is_a_clear_value_error():
+    with pytest.raises(ValueError, match=r"unknown coupling kind 'springs': expected one of direct, wave, tdpa"):
+        coupling_law("springs")
+    with pytest.raises(ValueError, match="unknown coupling kind"):
+        MasterCoupling("springs")
+    with pytest.raises(ValueError, match="unknown coupling kind"):
+        FollowerCoupling("springs")
+    with pytest.raises(ValueError, match="unknown coupling kind"):
+        DEFAULT_PARAMS[0].of("springs")
+
+
+def test_a_law_takes_only_its_own_parameters():
+    with pytest.raises(TypeError, match="TdpaParams"):
+        TdpaCoupling(P.wave)
+    with pytest.raises(TypeError, match="WaveParams"):
+        coupling_law("wave", P.tdpa)
+    assert coupling_law("tdpa", P.tdpa).params is P.tdpa
+    assert DirectCoupling().params == DirectParams()
+
+
+def test_the_ports_pick_the_law_once_per_dof():
+    m = MasterCoupling("tdpa")
+    assert m.kind is CouplingKind.TDPA
+    assert all(isinstance(law, TdpaCoupling) for law in m.laws)
+    assert m.params == tuple(p.tdpa for p in DEFAULT_PARAMS)
+    f = FollowerCoupling(CouplingKind.WAVE, tuple(p.wave for p in DEFAULT_PARAMS))  # the law's own, per DOF
+    assert f.params == tuple(p.wave for p in DEFAULT_PARAMS)
+    with pytest.raises(ValueError, match="one per DOF"):
+        MasterCoupling("direct", DEFAULT_PARAMS[:2])
+
+
+def test_the_ports_step_each_dof_with_its_law():
+    """The 3-DOF port gives what its laws give, DOF by DOF."""
+    m = MasterCoupling("wave")
+    pk = [PortPacket(0.1, 0.0, 0.0, 1e-3)] * 3
+    forces = m.step([0.01, 0.1, 0.1], None, pk, DT)
+    for i, p in enumerate(DEFAULT_PARAMS):
+        state, f, packet = WaveCoupling(p.wave).master_step(PortState(), [0.01, 0.1, 0.1][i], None, pk[i], DT)
+        assert (forces[i], m.states[i], m.packets[i]) == (f, state, packet)
