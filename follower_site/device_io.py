@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from follower_site.core import DeviceCommand, FollowerReading
-from follower_site.device import FollowerDevice, MechanismReporting
+from follower_site.device import FollowerDevice
 
 
-def read_follower(device: FollowerDevice) -> FollowerReading:
-    """The core's view of the device this tick (after ``device.update``)."""
-    faults = tuple(device.faults()) if isinstance(device, MechanismReporting) else ()
+def read_follower(device: FollowerDevice, mechanism: bool) -> FollowerReading:
+    """The core's view of the device this tick (after ``device.update``); ``mechanism``: the device
+    is a ``MechanismReporting`` one (decided once: a Protocol check per tick is slow)."""
+    faults = tuple(device.faults()) if mechanism else ()
     return FollowerReading(measured=device.measured_js(), force=device.measured_jf(), setpoint=device.setpoint_js(),
                            mechanism_faults=faults)
 

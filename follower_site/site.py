@@ -8,18 +8,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import msgspec
 import zenoh
 
 from follower_site.device import FollowerDevice, MechanismReporting
 from follower_site.catheter_sim import TipPublisher
 from follower_site.core import FollowerCore, FollowerCoreConfig, FollowerInbox
 from follower_site.device_io import apply_device_command, read_follower
+from follower_site.report import follower_status, follower_summary
 from telecath.core import keys
 from telecath.core.loop import LoopTimer, Periodic, StopFlag, run_fixed_rate
 from telecath.core.messages import FeederState, FollowerState, MasterCommand
-from telecath.core.status import (FeederStatus, FeederTotals, FollowerStatus, FollowerSummary, LoopStatus,
-                                  NamedForces, NamedJoints, TipStatus)
+from telecath.core.status import (FollowerStatus, FollowerSummary, LoopStatus)
 from transport.mailbox import Mailbox
 from transport.runtime import SiteRuntime
 
@@ -102,7 +101,7 @@ class FollowerSite:
         device.update(now)
         applied_before = self.core.applied_seq
         out = self.core.step(now, FollowerInbox(self._mailbox.drain(), self._presence.drain(),
-                                                self.rt.heartbeat.rtt.smoothed_s), read_follower(device))
+                                                self.rt.heartbeat.rtt.smoothed_s), read_follower(device, self.core.mechanism))
         apply_device_command(device, out.device)
         if self.config.record_apply_times and self.core.applied_seq != applied_before:
             self.apply_times.append((self.core.applied_seq, now))
@@ -134,30 +133,13 @@ class FollowerSite:
 
     def snapshot(self, now: float) -> FollowerStatus:
         """The core's and the device's state now (the runtime adds link and loop figures)."""
-        c, device = self.core, self.device
-        return FollowerStatus(
-            session=self.rt.session_name, t=now, mode=c.mode.value, mode_since=c.machine.since,
-            mode_reason=c.machine.reason, engage_epoch=c.engage_epoch, bound_session_id=c.bound_session,
-            measured=NamedJoints.of(device.measured_js()), commanded=NamedJoints.of(device.setpoint_js()),
-            force=NamedForces.of(device.measured_jf()), hold_since=c.hold_since, hold_reason=c.hold_reason,
-            holds=c.holds, faults=list(c.faults), dropped=dict(c.gate.drops), accepted=c.gate.accepted,
-            tracking_error_rms=c.tracking_error_rms(),
-            feeder=FeederStatus(**self._mechanism.feeder_status()) if self._mechanism is not None else None,
-            tip=TipStatus(**self.catheter.status()) if self.catheter is not None else None)
+        return follower_status(self.rt.session_name, now, self.core, self.device, self.catheter)
 
     # -------------------------------------------------------------- reporting
     def summary(self) -> FollowerSummary:
-        now = self.rt.clock()
-        self.rt.live = self.snapshot(now)
-        status = self.rt.status()
-        c = self.core
-        return FollowerSummary(
-            **msgspec.structs.asdict(status),
-            hold_events=list(c.hold_events),
-            max_move_in_hold=NamedJoints.of(c.max_move_in_hold),
-            feeder_totals=FeederTotals(**self._mechanism.feeder_summary()) if self._mechanism is not None else None,
-            catheter=self.catheter.summary() if self.catheter is not None else None,
-            apply_times=self.apply_times if self.config.record_apply_times else None)
+        self.rt.live = self.snapshot(self.rt.clock())
+        return follower_summary(self.rt.status(), self.core, self.device, self.catheter,
+                                self.apply_times if self.config.record_apply_times else None)
 
     def close(self) -> None:
         if self.tip_pub is not None:

@@ -94,7 +94,7 @@ class LockstepSites:
     def follower_tick(self, now: float) -> None:
         device = self.follower_device
         device.update(now)
-        out = self.follower.step(now, FollowerInbox(self.m2f.receive(now), (), self.rtt_s), read_follower(device))
+        out = self.follower.step(now, FollowerInbox(self.m2f.receive(now), (), self.rtt_s), read_follower(device, self.follower.mechanism))
         apply_device_command(device, out.device)
         self.f2m.send(now, out.feedback)
         if self.after_follower is not None:

@@ -10,6 +10,8 @@ Afterwards it pairs every capture frame with the desired pose (ideal kinematics)
 the errors (:mod:`telecath.experiments.metrics`, :mod:`telecath.experiments.report`).
 
 ``--sweep delay=0,50,100ms --sweep loss=0,5%`` repeats that over the grid of impairments.
+``--lockstep`` plays the same runs on the shipped cores on one simulated clock instead
+(:mod:`telecath.experiments.paths_lockstep`; no MCAP), ``--jobs`` of them at once.
 Known state: every scenario starts with a fresh follower at home (0, 0, 0) (checked from its
 first tip sample) and a master whose handle starts at the scenario's start pose, so the master's
 indexing maps scenario actuation 1:1 onto follower joints; a path scenario's repeats follow
@@ -22,17 +24,20 @@ import argparse
 import copy
 import itertools
 import json
+import os
 import re
 import sys
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from follower_site.catheter_sim import DEFAULT_SHAFT_PLAY_R_DEG, DEFAULT_SHAFT_PLAY_T_MM, add_shaft_play_arguments
 from telecath.core.errors import UserError
+from telecath.core.status import FollowerSummary, load_summary
 from telecath.core.units import parse_duration
 from telecath.experiments import metrics
 from transport.flags import (
@@ -46,7 +51,9 @@ from transport.flags import (
     stderr_progress,
 )
 
-READY_TIMEOUT_S = 30.0
+if TYPE_CHECKING:
+    from telecath.experiments.paths_lockstep import LockstepJob
+
 DEFAULT_SCENARIOS = ("approaching", "circular", "infinity", "spiral")
 DEFAULT_SWEEP_SCENARIO = "circular"
 DEFAULT_RATE_HZ = "500"
@@ -82,6 +89,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "machine must not HOLD an open-loop run; HOLDs are counted in the report)")
     add_shaft_play_arguments(parser)
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    parser.add_argument("--lockstep", action="store_true",
+                        help="run both sites' shipped cores, the follower mechanism, catheter and motion capture in "
+                             "worker processes on one simulated clock (no Zenoh, no OS timing): deterministic per "
+                             "--seed and faster than real time; no MCAP recording is written")
+    parser.add_argument("--jobs", type=int, metavar="N",
+                        help="--lockstep: run this many scenario runs at once, one process each (default: the CPU "
+                             "count)")
     parser.add_argument("--rate", default=DEFAULT_RATE_HZ, metavar="HZ",
                         help=f"both sites' loop rate (default {DEFAULT_RATE_HZ} Hz: on 2 cores the two 1 kHz loops "
                              "plus this recorder overrun; see docs/experiments.md)")
@@ -154,8 +168,7 @@ class RunData:
     commands: np.ndarray  # (n, 5): seq, t_send, T, R, B (engaged commands only)
     t0: float  # the master's script time zero (its first command's t_send)
     start_joints: tuple[float, float, float]
-    follower: dict = field(default_factory=dict)
-    master: dict = field(default_factory=dict)
+    follower: FollowerSummary | None = None  # None: the follower left no readable summary
     wall_s: float = 0.0
     recording: str = ""
     recorder: dict = field(default_factory=dict)
@@ -223,7 +236,7 @@ def run_scenario(args: argparse.Namespace, scenario, run_dir: Path, limits, on_p
     from sim.mocap import MocapConfig, MotionCapture
     from sim.scenario import ScenarioMotion
     from telecath.core import keys
-    from telecath.experiments.supervisor import SiteChild
+    from telecath.experiments.supervisor import SitePair
     from telecath.observe.recording import SessionRecorder
     from transport.ports import free_tcp_port
     from transport.session import TransportConfig, open_session
@@ -239,71 +252,59 @@ def run_scenario(args: argparse.Namespace, scenario, run_dir: Path, limits, on_p
     scenario_file = run_dir / "scenario.toml"
     scenario_file.write_text(_scenario_toml(scenario), encoding="utf-8")
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    common = [sys.executable, "-m", "telecath.cli"]
-    shared = ["--session", session, "--rate", str(rate), "--events", *impairment_argv(args)]
+    shared = ["--session", session, "--rate", str(rate), *impairment_argv(args)]
     speed = ",".join(f"{v:g}" for v in limits.max_speed.as_tuple())
     duration = motion.duration_s + 0.5
     wall_start = time.monotonic()
-    follower = SiteChild("follower", [*common, "follower", *shared, "--listen", endpoint, "--watchdog", args.watchdog,
-                                      "--follower-device", args.follower_device,
-                                      "--marker-g", f"{mocap_config.marker_g:g}",
-                                      "--shaft-play-t", str(getattr(args, "shaft_play_t", DEFAULT_SHAFT_PLAY_T_MM)),
-                                      "--shaft-play-r", str(getattr(args, "shaft_play_r", DEFAULT_SHAFT_PLAY_R_DEG)),
-                                      "--summary", str(run_dir / "follower.json")], run_dir)
-    master = z = recorder = None
+    z = recorder = None
     commands, tips = _CommandLog(), _TipLog(MotionCapture(mocap_config))
     subs = []
-    try:
-        follower.wait_ready(READY_TIMEOUT_S)
-        z = open_session(TransportConfig(connect=(endpoint,)))
-        recorder = SessionRecorder(z, session, run_dir / "recording.mcap").start()
-        subs.append(z.declare_subscriber(keys.stream_key(session, "master", "command"), commands.on_sample))
-        subs.append(z.declare_subscriber(keys.stream_key(session, "follower", "tip"), tips.on_sample))
-        _wait_for(lambda: tips.first_measured is not None, 10.0, "no tip samples from the follower (is its catheter "
-                                                                 "model on? --tip-rate must be > 0)")
-        start = tips.first_measured
-        if any(abs(a - b) > tol for a, b, tol in zip(start, scenario.start.as_tuple(), START_TOLERANCE)):
-            raise UserError(f"{scenario.name}: the follower started at {tuple(round(v, 3) for v in start)}, not at the "
-                            f"scenario's start {scenario.start.as_tuple()} (tolerance {START_TOLERANCE})")
-        master = SiteChild("master", [*common, "master", *shared, "--connect", endpoint, "--duration", f"{duration:g}",
-                                      "--scenario", str(scenario_file), "--scenario-speed", speed,
-                                      "--summary", str(run_dir / "master.json")], run_dir)
-        master.wait_ready(READY_TIMEOUT_S)
-        t_ready = time.monotonic()
-        deadline = t_ready + duration + 30.0
-        while master.proc.poll() is None:
-            if follower.proc.poll() is not None:
-                raise UserError(f"follower site stopped unexpectedly: {follower.last_error()}")
-            if time.monotonic() > deadline:
-                raise UserError(f"{scenario.name}: the master did not finish in time")
-            if on_progress is not None:
-                on_progress(min(time.monotonic() - t_ready, duration))
-            time.sleep(0.25)
-        if master.proc.returncode != 0:
-            raise UserError(f"master site failed: {master.last_error()}")
-    finally:
-        for sub in subs:
-            try:
-                sub.undeclare()
-            except Exception:
-                pass
-        for child in (master, follower):
-            if child is not None:
-                child.stop()
-        if recorder is not None:
-            recorder.close()
-        if z is not None:
-            z.close()
+    with SitePair(run_dir, shared, endpoint) as sites:
+        try:
+            sites.start_follower("--watchdog", args.watchdog, "--follower-device", args.follower_device,
+                                 "--marker-g", f"{mocap_config.marker_g:g}",
+                                 "--shaft-play-t", str(getattr(args, "shaft_play_t", DEFAULT_SHAFT_PLAY_T_MM)),
+                                 "--shaft-play-r", str(getattr(args, "shaft_play_r", DEFAULT_SHAFT_PLAY_R_DEG)),
+                                 "--summary", str(run_dir / "follower.json"))
+            z = open_session(TransportConfig(connect=(endpoint,)))
+            recorder = SessionRecorder(z, session, run_dir / "recording.mcap").start()
+            subs.append(z.declare_subscriber(keys.stream_key(session, "master", "command"), commands.on_sample))
+            subs.append(z.declare_subscriber(keys.stream_key(session, "follower", "tip"), tips.on_sample))
+            _wait_for(lambda: tips.first_measured is not None, 10.0, "no tip samples from the follower (is its "
+                                                                     "catheter model on? --tip-rate must be > 0)")
+            start = tips.first_measured
+            check_start(scenario, start)
+            sites.start_master("--duration", f"{duration:g}", "--scenario", str(scenario_file),
+                               "--scenario-speed", speed, "--summary", str(run_dir / "master.json"))
+            sites.wait_master(duration, scenario.name, on_progress, grace_s=30.0, poll_s=0.25)
+        finally:
+            for sub in subs:
+                try:
+                    sub.undeclare()
+                except Exception:
+                    pass
+            sites.stop()  # before the recorder closes: it records the sites to the end
+            if recorder is not None:
+                recorder.close()
+            if z is not None:
+                z.close()
     if commands.first is None or not commands.rows:
         raise UserError(f"{scenario.name}: the master never engaged (no engaged commands seen); logs in {run_dir}")
     seq1, t_first = commands.first
     t0 = t_first - (seq1 - 1) / rate  # the script's time zero: the master's first tick (seq 1)
     return RunData(scenario=scenario, motion=motion, frames=tips.mocap.frames(), t0=t0,
                    commands=np.asarray(sorted(commands.rows), dtype=float), start_joints=tuple(start),
-                   follower=_load_json(run_dir / "follower.json"), master=_load_json(run_dir / "master.json"),
+                   follower=load_summary(run_dir / "follower.json", FollowerSummary),
                    wall_s=time.monotonic() - wall_start, recording=str(run_dir / "recording.mcap"),
                    recorder={"messages": recorder.message_count if recorder else 0,
                              "dropped": recorder.dropped if recorder else 0})
+
+
+def check_start(scenario, start: tuple[float, float, float]) -> None:
+    """The follower's first measured joints (mm, deg, deg) must be the scenario's start (within START_TOLERANCE)."""
+    if any(abs(a - b) > tol for a, b, tol in zip(start, scenario.start.as_tuple(), START_TOLERANCE)):
+        raise UserError(f"{scenario.name}: the follower started at {tuple(round(v, 3) for v in start)}, not at the "
+                        f"scenario's start {scenario.start.as_tuple()} (tolerance {START_TOLERANCE})")
 
 
 def _wait_for(predicate, timeout_s: float, message: str) -> None:
@@ -313,13 +314,6 @@ def _wait_for(predicate, timeout_s: float, message: str) -> None:
         if time.monotonic() > end:
             raise UserError(message)
         event.wait(0.05)
-
-
-def _load_json(path: Path) -> dict:
-    try:
-        return json.loads(path.read_text())
-    except (FileNotFoundError, json.JSONDecodeError):
-        return {}
 
 
 def _scenario_toml(scenario) -> str:
@@ -389,12 +383,14 @@ def analyze_run(run: RunData, kinematics=None) -> dict:
     setpoints = np.column_stack([np.interp(applied, seqs, cmds[:, k]) for k in (2, 3, 4)])
     segs = [motion.segment_at(float(t)) if ok else None for t, ok in zip(t_cmd, known)]
     # HOLDs during the run; the master leaving at the end ("master_gone") is the normal end of a run
-    holds = sum(1 for h in run.follower.get("hold_events") or [] if h.get("reason") != "master_gone")
+    follower = run.follower
+    holds = sum(1 for h in follower.hold_events if h.reason != "master_gone") if follower is not None else None
     base = {"scenario": run.scenario.name, "kind": run.scenario.kind, "repeats": run.scenario.repeat,
             "frames": len(frames), "wall_s": round(run.wall_s, 2), "script_s": round(motion.duration_s, 2),
             "start_joints": [round(v, 4) for v in run.start_joints], "follower_holds": holds,
-            "dropped": run.follower.get("dropped"),
-            "feeder_faults": [f.get("fault") for f in (run.follower.get("feeder") or {}).get("faults", [])],
+            "dropped": follower.dropped if follower is not None else None,
+            "feeder_faults": [f.get("fault") for f in follower.feeder_totals.faults]
+            if follower is not None and follower.feeder_totals is not None else [],
             "recording": run.recording, "recorder": run.recorder,
             "command_age_ms": None}
     if known.any():
@@ -453,20 +449,9 @@ def _load_scenarios(names: list[str], repeat: int | None):
 
 
 def run(args: argparse.Namespace) -> int:
-    from sim.scenario import ScenarioMotion
     from telecath.experiments import report
 
-    session_from_args(args)
-    rate_from_args(args)
-    profile_from_args(args)  # validates the impairment flags before anything starts
-    if parse_duration(args.watchdog, "--watchdog") <= 0:
-        raise UserError("--watchdog: must be > 0")
-    from telecath.core.units import parse_positive_float
-
-    shaft_play = {"translation_mm": parse_positive_float(getattr(args, "shaft_play_t", DEFAULT_SHAFT_PLAY_T_MM),
-                                                         "--shaft-play-t", strict=False),
-                  "rotation_deg": parse_positive_float(getattr(args, "shaft_play_r", DEFAULT_SHAFT_PLAY_R_DEG),
-                                                       "--shaft-play-r", strict=False)}
+    shaft_play = _check_flags(args)
     axes = parse_sweep(args.sweep)
     names = args.scenario or ([DEFAULT_SWEEP_SCENARIO] if axes else list(DEFAULT_SCENARIOS))
     scenarios = _load_scenarios(names, args.repeat if args.repeat is not None else (1 if axes else None))
@@ -474,34 +459,16 @@ def run(args: argparse.Namespace) -> int:
     cells = sweep_cells(axes) if axes else [{}]
     out = Path(args.out) if args.out else Path(f"paths-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
-    planned = [ScenarioMotion(s, limits).duration_s + SITE_START_S for s in scenarios] * len(cells)
-    total = sum(planned)
     started = time.monotonic()
-    results = []
-    with stderr_progress() as progress:
-        task = progress.add_task("paths", total=total)
-        done = 0.0
-        k = 0
-        for cell in cells:
-            cargs = cell_args(args, cell)
-            profile = profile_from_args(cargs)
-            cell_name = "_".join(f"{key}-{value}".replace("%", "pct") for key, value in cell.items())
-            cell_results = {}
-            for scenario in scenarios:
-                label = f"{scenario.name}" + (f" [{', '.join(f'{a}={b}' for a, b in cell.items())}]" if cell else "")
-                progress.update(task, description=label)
-                run_dir = out / "runs" / (f"{cell_name}/{scenario.name}" if cell else scenario.name)
-                base = done
-                data = run_scenario(cargs, scenario, run_dir, limits,
-                                    on_progress=lambda e, b=base: progress.update(task, completed=b + e))
-                done += planned[k]
-                k += 1
-                progress.update(task, completed=done)
-                cell_results[scenario.name] = analyze_run(data)
-            results.append({"cell": cell, "impairment": profile.to_dict(), "scenarios": cell_results})
+    if args.lockstep:
+        results = _run_lockstep(lockstep_jobs(args, cells, scenarios, limits, shaft_play), cells, scenarios,
+                                args.jobs or os.cpu_count() or 1)
+    else:
+        results = _run_realtime(args, cells, scenarios, limits, out)
     wall = time.monotonic() - started
     summary = report.build_summary(results, axes, wall_s=wall, rate_hz=rate_from_args(args),
                                    follower_device=args.follower_device, limits=limits, out=out)
+    summary["mode"] = "lockstep" if args.lockstep else "realtime"
     summary["shaft_play"] = shaft_play
     figures = report.write_all(out, results, axes, summary, plots=not args.no_plots)
     summary["figures"] = figures
@@ -512,6 +479,93 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_flags(args: argparse.Namespace) -> dict[str, float]:
+    """Validate the flags before anything starts; returns the shaft play (mm, deg)."""
+    from telecath.core.units import parse_positive_float
+
+    session_from_args(args)
+    rate_from_args(args)
+    profile_from_args(args)
+    if parse_duration(args.watchdog, "--watchdog") <= 0:
+        raise UserError("--watchdog: must be > 0")
+    if args.jobs is not None:
+        if not args.lockstep:
+            raise UserError("--jobs: only with --lockstep (the real-time mode runs one scenario at a time)")
+        if args.jobs < 1:
+            raise UserError(f"--jobs: must be >= 1, got {args.jobs}")
+    return {"translation_mm": parse_positive_float(getattr(args, "shaft_play_t", DEFAULT_SHAFT_PLAY_T_MM),
+                                                   "--shaft-play-t", strict=False),
+            "rotation_deg": parse_positive_float(getattr(args, "shaft_play_r", DEFAULT_SHAFT_PLAY_R_DEG),
+                                                 "--shaft-play-r", strict=False)}
+
+
+def _cell_name(cell: dict[str, str]) -> str:
+    return "_".join(f"{key}-{value}".replace("%", "pct") for key, value in cell.items())
+
+
+def _run_realtime(args: argparse.Namespace, cells: list[dict[str, str]], scenarios, limits, out: Path) -> list[dict]:
+    """Every cell's scenarios one after the other over the two site processes (:func:`run_scenario`)."""
+    from sim.scenario import ScenarioMotion
+
+    planned = [ScenarioMotion(s, limits).duration_s + SITE_START_S for s in scenarios] * len(cells)
+    results = []
+    with stderr_progress() as progress:
+        task = progress.add_task("paths", total=sum(planned))
+        done = 0.0
+        k = 0
+        for cell in cells:
+            cargs = cell_args(args, cell)
+            cell_results = {}
+            for scenario in scenarios:
+                label = f"{scenario.name}" + (f" [{', '.join(f'{a}={b}' for a, b in cell.items())}]" if cell else "")
+                progress.update(task, description=label)
+                run_dir = out / "runs" / (f"{_cell_name(cell)}/{scenario.name}" if cell else scenario.name)
+                base = done
+                data = run_scenario(cargs, scenario, run_dir, limits,
+                                    on_progress=lambda e, b=base: progress.update(task, completed=b + e))
+                done += planned[k]
+                k += 1
+                progress.update(task, completed=done)
+                cell_results[scenario.name] = analyze_run(data)
+            results.append({"cell": cell, "impairment": profile_from_args(cargs).to_dict(), "scenarios": cell_results})
+    return results
+
+
+def lockstep_jobs(args: argparse.Namespace, cells: list[dict[str, str]], scenarios, limits,
+                  shaft_play: dict[str, float]) -> list[LockstepJob]:
+    """The :class:`~telecath.experiments.paths_lockstep.LockstepJob` of every (cell, scenario), cells slowest."""
+    from telecath.experiments.paths_lockstep import LockstepJob
+
+    rate = rate_from_args(args)
+    watchdog = parse_duration(args.watchdog, "--watchdog")
+    return [LockstepJob(scenario, limits, profile_from_args(cell_args(args, cell)), args.seed, rate, watchdog,
+                        args.follower_device, shaft_play["translation_mm"], shaft_play["rotation_deg"])
+            for cell in cells for scenario in scenarios]
+
+
+def _run_lockstep(jobs: list[LockstepJob], cells: list[dict[str, str]], scenarios, workers: int) -> list[dict]:
+    """Every job in lockstep over ``workers`` processes, the progress in simulated seconds."""
+    from telecath.experiments.paths_lockstep import run_jobs
+
+    durations = [job.duration_s for job in jobs]
+    done = [0.0] * len(jobs)
+    with stderr_progress() as progress:
+        processes = min(workers, len(jobs))
+        task = progress.add_task(f"paths (lockstep, {processes} process{'es' if processes > 1 else ''})",
+                                 total=sum(durations))
+
+        def advance(index: int, t: float) -> None:
+            done[index] = t
+            progress.update(task, completed=sum(done))
+
+        analysed = run_jobs(jobs, workers, advance)
+        progress.update(task, completed=sum(durations))
+    n = len(scenarios)
+    return [{"cell": cell, "impairment": jobs[k * n].profile.to_dict(),
+             "scenarios": {s.name: analysed[k * n + j] for j, s in enumerate(scenarios)}}
+            for k, cell in enumerate(cells)]
+
+
 def _json_default(value):
     if isinstance(value, np.generic):
         return value.item()
@@ -520,4 +574,5 @@ def _json_default(value):
     raise TypeError(f"not JSON serializable: {type(value).__name__}")
 
 
-__all__ = ["add_arguments", "run", "parse_sweep", "sweep_cells", "analyze_run", "run_scenario", "ideal_positions"]
+__all__ = ["add_arguments", "run", "parse_sweep", "sweep_cells", "analyze_run", "run_scenario", "ideal_positions",
+           "check_start", "lockstep_jobs"]

@@ -141,6 +141,10 @@ class SitePair:
         return self
 
     def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def stop(self) -> None:
+        """Stop both (master first); again is harmless."""
         for child in (self.master, self.follower):
             if child is not None:
                 child.stop()
