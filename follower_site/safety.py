@@ -27,6 +27,8 @@ DROP_REASONS = (
     "over_speed",       # velocity field or implied setpoint rate above the speed limit
     "jump",             # engaging would jump more than max_engage_jump from the current position
     "needs_reengage",   # follower is in HOLD: only a new engage epoch may leave it
+    "old_epoch",        # from the bound master but an engage epoch older than the current one
+    "retired_session",  # from a master session that was bound before and replaced: never again
     "not_engaged",      # no master bound and the command does not engage
     "fault",            # the follower is in FAULT: nothing is acted on until it restarts
 )
@@ -71,6 +73,9 @@ class _WindowMin:
         return min(v for _, v in self._mins)
 
 
+RETIRED_KEPT = 64  # replaced master sessions remembered (a replay of an older one is a new session)
+
+
 class CommandGate:
     """The follower's acceptance rules for master commands (pure; times are passed in).
 
@@ -89,6 +94,7 @@ class CommandGate:
         self.drops: Counter[str] = Counter()
         self.accepted = 0
         self._transit_min = _WindowMin()
+        self._retired: deque[str] = deque(maxlen=RETIRED_KEPT)  # sessions once bound, then replaced
 
     def drop(self, reason: str) -> str:
         self.drops[reason] += 1
@@ -106,10 +112,14 @@ class CommandGate:
         if new_session:
             if self.bound_session is not None and master_alive(self.bound_session):
                 return self.drop("wrong_session")
+            if cmd.session_id in self._retired:
+                return self.drop("retired_session")
             if not cmd.engaged:
                 return self.drop("not_engaged")
         elif cmd.seq <= self.last_seq:
             return self.drop("stale_seq")
+        elif cmd.engage_epoch < self.engage_epoch:
+            return self.drop("old_epoch")
         if not new_session:
             transit_min = self._transit_min.add(t_recv, t_recv - cmd.t_send)
             if (t_recv - cmd.t_send) - transit_min > cfg.max_age_s:
@@ -131,6 +141,8 @@ class CommandGate:
 
     def _accept(self, cmd: MasterCommand, t_recv: float, new_session: bool, engaging: bool) -> Verdict:
         if new_session:
+            if self.bound_session is not None:
+                self._retired.append(self.bound_session)
             self.bound_session = cmd.session_id
             self._transit_min = _WindowMin()
             self._transit_min.add(t_recv, t_recv - cmd.t_send)

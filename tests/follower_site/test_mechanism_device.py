@@ -193,7 +193,10 @@ def test_feeder_status_travels_in_the_follower_state():
     state = FollowerState(session_id="", seq=1, t_send=0.0, mode=Mode.ENGAGED, measured=Joints(), commanded=Joints(),
                           feeder=feeder)
     decoded = decoder_for("state").decode(encode(state))
-    assert decoded.feeder.phase == dev.state.phase.value
-    assert decoded.feeder.cart_gripper in ("OPEN", "CLOSING", "CLOSED", "OPENING")
+    assert decoded.feeder.phase == dev.state.phase.value == "DRIVE"
+    # 3 mm into the 20 mm stroke the cart drives the shaft: its gripper closed, the forward one open
+    assert (decoded.feeder.cart_gripper, decoded.feeder.forward_gripper) == ("CLOSED", "OPEN")
+    assert (decoded.feeder.cart_gripper, decoded.feeder.forward_gripper) == tuple(g.value for g in dev.reading.grippers)
+    assert decoded.feeder == feeder
     # an old reader without the field still decodes the message
     assert msgspec.msgpack.decode(encode(state))["feeder"]["strokes"] == 1

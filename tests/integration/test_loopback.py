@@ -67,11 +67,14 @@ def test_killing_the_master_holds_the_follower_and_it_stays_put():
     assert result.returncode == 0, result.stderr
     summary = last_json_line(result.stdout)
     assert summary["follower_mode"] == "HOLD"
+    # One HOLD, the kill's, and liveliness caught it: the killed process's link closes, its token goes at
+    # once. A watchdog HOLD here would mean the token was missed (the watchdog only covers a silent master).
+    assert [event["reason"] for event in summary["hold_events"]] == ["master_gone"], summary["hold_events"]
+    # hold_latency_ms: from the kill to that HOLD. Beating the 100 ms watchdog is what made it master_gone.
     assert summary["hold_latency_ms"] is not None
     assert 0 <= summary["hold_latency_ms"] <= 100 + 50
     assert all(abs(v) <= MAX_MOVE_IN_HOLD[k] for k, v in summary["max_move_in_hold"].items()), \
         summary["max_move_in_hold"]
-    assert summary["hold_events"][0]["reason"] in ("master_gone", "watchdog")
 
 
 def test_frozen_master_trips_the_watchdog():

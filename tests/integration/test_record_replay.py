@@ -155,7 +155,7 @@ def test_sigterm_finishes_the_file_for_seeking_readers(sites, tmp_path):
 
 
 def test_replay_summary_of_the_killed_file(killed_recording):
-    path, _ = killed_recording
+    path, kill_ns = killed_recording
     result = run_cli("replay", str(path), "--summary", "--json")
     assert result.returncode == 0, result.stderr
     summary = last_json_line(result.stdout)
@@ -163,8 +163,17 @@ def test_replay_summary_of_the_killed_file(killed_recording):
     assert summary["truncated"] or not summary["complete"]
     assert summary["messages"] == len(messages)
     command = summary["channels"][f"telecath/{SESSION}/master/command"]
-    assert command["count"] == sum(1 for m in messages if m.topic.endswith("/master/command"))
-    assert command["span_s"] >= 2.0
+    commands = [m for m in messages if m.topic.endswith("/master/command")]
+    assert command["count"] == len(commands)
+    # The span is that of the recorded commands' receive times: the fixture waited for 2 s of them, then
+    # killed the recorder 0.45 s later, so it is 2 s at least and at most from the first command to the kill.
+    first_ns, last_ns = min(m.log_time_ns for m in commands), max(m.log_time_ns for m in commands)
+    assert command["span_s"] == pytest.approx((last_ns - first_ns) / 1e9, abs=1e-6)
+    assert 2.0 <= command["span_s"] <= (kill_ns - first_ns) / 1e9
+    # ... and matches what the master published over it: its send times span the same (a receive may lag).
+    t_send = [decoder_for("command").decode(m.data).t_send for m in commands]
+    assert command["span_s"] == pytest.approx(max(t_send) - min(t_send), abs=0.5)
+    assert command["rate_hz"] == pytest.approx((command["count"] - 1) / command["span_s"], rel=1e-3)
     assert command["rate_hz"] > 100  # the 1 kHz master, as received by a recorder on a busy machine
     assert command["sample"]["seq"] >= 1 and len(command["sample"]["setpoint"]) == 3
     human = run_cli("replay", str(path))

@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import threading
 import time
+from pathlib import Path
+from typing import NamedTuple
 
 import msgspec
 import pytest
@@ -95,8 +97,15 @@ def publish_all(zenoh_session, messages):
     return publishers
 
 
+class Recorded(NamedTuple):
+    path: Path
+    messages: list[tuple[str, bytes]]  # (key, payload) as published
+    status: dict  # the status queryable's reply
+    published_ns: tuple[int, int]  # wall clock just before the first publication, and once all had arrived
+
+
 @pytest.fixture
-def recorded(zenoh_pair, tmp_path):
+def recorded(zenoh_pair, tmp_path) -> Recorded:
     """A finished recording of 50 messages per stream, a status reply and a liveliness token's life."""
     a, b = zenoh_pair
     path = tmp_path / "run.mcap"
@@ -112,18 +121,20 @@ def recorded(zenoh_pair, tmp_path):
         probe = b.declare_publisher(f"telecath/{SESSION}/master/probe")
         wait_until(lambda: probe.put(b"probe") or rec.counts.get(f"telecath/{SESSION}/master/probe", 0) > 0,
                    what="subscription to reach the publisher")
+        published_from = time.time_ns()
         publish_all(b, messages)
         token.undeclare()
         wait_until(lambda: rec.counts.get(alive_key, 0) >= 2, what="liveliness delete")
         wait_until(lambda: all(rec.counts.get(k, 0) >= 50 for k, _ in messages[:len(STREAM_TYPES)]),
                    what="all messages")
+        arrived_by = time.time_ns()
         wait_until(lambda: rec.counts.get(f"telecath/{SESSION}/follower/status", 0) >= 1, what="a status reply")
     queryable.undeclare()
-    return path, messages, status
+    return Recorded(path, messages, status, (published_from, arrived_by))
 
 
 def test_round_trip_keeps_every_payload_with_channels_schemas_and_times(recorded):
-    path, messages, status = recorded
+    path, messages, status, _ = recorded
     got = list(read_recording(path))
     for stream_key in {k for k, _ in messages}:
         recorded_payloads = [m.data for m in got if m.topic == stream_key]
@@ -156,22 +167,28 @@ def test_round_trip_keeps_every_payload_with_channels_schemas_and_times(recorded
 
 
 def test_summary_counts_rates_spans_and_decodes_a_sample(recorded):
-    path, messages, _ = recorded
+    path, _, _, (published_from, arrived_by) = recorded
     summary = summarize(path)
     assert summary["complete"] and not summary["truncated"]
     assert summary["recording"]["session"] == SESSION
     command = summary["channels"][f"telecath/{SESSION}/master/command"]
     assert command["count"] == 50
     assert command["sample"]["seq"] == 1 and command["sample"]["setpoint"] == [0.1, 2.0, -3.0]
-    assert command["span_s"] >= 0 and command["first"] <= command["last"]
-    if command["span_s"] > 0:
-        assert command["rate_hz"] == pytest.approx(49 / command["span_s"], rel=1e-3)
+    # The span is the one between the first and the last command's receive (log) times ...
+    log_ns = [m.log_time_ns for m in read_recording(path) if m.topic == f"telecath/{SESSION}/master/command"]
+    assert (command["first_ns"], command["last_ns"]) == (min(log_ns), max(log_ns))
+    assert command["span_s"] == pytest.approx((max(log_ns) - min(log_ns)) / 1e9, abs=1e-6)
+    # ... all received while the fixture published them: after the first put, before all had arrived.
+    assert published_from <= command["first_ns"] < command["last_ns"] <= arrived_by
+    assert 0 < command["span_s"] <= (arrived_by - published_from) / 1e9
+    assert command["first"] < command["last"]
+    assert command["rate_hz"] == pytest.approx(49 / command["span_s"], rel=1e-3)
     assert summary["messages"] == sum(ch["count"] for ch in summary["channels"].values())
 
 
 def test_a_file_cut_anywhere_reads_as_a_prefix(recorded, tmp_path):
     """What a SIGKILL leaves (a file cut at any byte) reads up to its last complete record."""
-    path, _, _ = recorded
+    path = recorded.path
     data = path.read_bytes()
     full = [(m.topic, m.data) for m in read_recording(path)]
     cut_file = tmp_path / "cut.mcap"
@@ -261,7 +278,7 @@ def test_the_recorder_only_subscribes_and_queries(zenoh_pair, tmp_path):
 
 
 def test_publish_recording_replays_samples_under_a_new_session(recorded, zenoh_pair):
-    path, messages, _ = recorded
+    path = recorded.path
     a, b = zenoh_pair
     collector = SampleCollector()
     received = collector.samples
@@ -281,7 +298,7 @@ def test_publish_recording_replays_samples_under_a_new_session(recorded, zenoh_p
 
 
 def test_publish_rejects_bad_speed_and_session(recorded, zenoh_pair):
-    path, _, _ = recorded
+    path = recorded.path
     a, _ = zenoh_pair
     for speed in (0.0, -1.0, float("inf"), float("nan")):
         with pytest.raises(UserError, match="--speed"):
@@ -306,7 +323,7 @@ def _error(capsys, *argv: str) -> str:
 
 
 def test_replay_errors_are_one_line(capsys, tmp_path, recorded):
-    path, _, _ = recorded
+    path = recorded.path
     assert "no such file" in _error(capsys, "replay", str(tmp_path / "missing.mcap"))
     junk = tmp_path / "junk.mcap"
     junk.write_bytes(b"definitely not mcap" * 10)
@@ -327,7 +344,7 @@ def test_replay_errors_are_one_line(capsys, tmp_path, recorded):
 
 
 def test_replay_summary_json(capsys, recorded):
-    path, _, _ = recorded
+    path = recorded.path
     assert main(["replay", str(path), "--summary", "--json"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["channels"][f"telecath/{SESSION}/follower/state"]["count"] == 50
@@ -351,7 +368,7 @@ def test_record_errors_are_one_line(capsys, tmp_path, endpoint):
 
 
 def test_a_file_missing_only_its_closing_magic_is_not_complete(recorded, tmp_path):
-    path, _, _ = recorded
+    path = recorded.path
     data = path.read_bytes()
     cut_file = tmp_path / "nearly.mcap"
     for missing in range(1, 8):
