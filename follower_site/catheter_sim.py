@@ -21,11 +21,14 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 import numpy as np
 
+from telecath.core.errors import UserError
 from telecath.core.joints import Joints
 from telecath.core.messages import TipState
+from telecath.core.units import parse_positive_float
 
 DEFAULT_TIP_RATE_HZ = 250.0
 # = sim.catheter.transmission.DEFAULT_*_PLAY (tested equal; not imported here to keep --help light)
@@ -40,7 +43,8 @@ class CatheterSim:
                  transmission=None):
         if not rate_hz > 0:
             raise ValueError(f"tip rate must be > 0 Hz, got {rate_hz!r}")
-        from sim.catheter import transmission as tr  # here, not at import: `telecath follower --help` stays light
+        # start-up: the catheter model (scipy) loads with a CatheterSim, not for `telecath follower --help`
+        from sim.catheter import transmission as tr
         from sim.catheter.knob import knob_step
 
         self._knob_step = knob_step
@@ -132,36 +136,26 @@ def add_shaft_play_arguments(parser) -> None:
 
 
 def from_args(args: argparse.Namespace) -> CatheterSim | None:
-    from telecath.core.units import parse_positive_float
-
     rate = parse_positive_float(getattr(args, "tip_rate", DEFAULT_TIP_RATE_HZ), "--tip-rate", strict=False)
     if rate == 0:
         return None
-    from sim.tip_map_data import load_default_tip_map
-
     path = getattr(args, "tip_map", None)
     if path is not None:
-        from pathlib import Path
-
-        from telecath.core.errors import UserError
-
         if not Path(path).is_file():
             raise UserError(f"--tip-map: file not found: {path}")
     marker_g = parse_positive_float(getattr(args, "marker_g", "0"), "--marker-g", strict=False)
     if marker_g > 50:
-        from telecath.core.errors import UserError
-
         raise UserError(f"--marker-g: {marker_g:g} g would fold the 0.4 g active section; at most 50 g")
     play_t = parse_positive_float(getattr(args, "shaft_play_t", DEFAULT_SHAFT_PLAY_T_MM), "--shaft-play-t",
                                   strict=False)
     play_r = parse_positive_float(getattr(args, "shaft_play_r", DEFAULT_SHAFT_PLAY_R_DEG), "--shaft-play-r",
                                   strict=False)
     if play_t > 50 or play_r > 90:
-        from telecath.core.errors import UserError
-
         raise UserError(f"--shaft-play-t/-r: at most 50 mm and 90 deg (a slack shaft, not a play), "
                         f"got {play_t:g} mm, {play_r:g} deg")
+    # start-up: the catheter model (scipy) loads only when the tip is simulated (not with --tip-rate 0)
     from sim.catheter.transmission import TransmissionParams
+    from sim.tip_map_data import load_default_tip_map
 
     tip_map, info = load_default_tip_map(path=path, marker_g=marker_g)
     return CatheterSim(tip_map, rate_hz=rate, map_info=info, transmission=TransmissionParams.of(play_t, play_r))

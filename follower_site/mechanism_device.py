@@ -27,7 +27,10 @@ from follower_site.drives import (
     reference_speed_limits,
 )
 from follower_site.mcu_sim import McuConfig, McuSim
+from follower_site.sim_device import LagFollowerDevice
+from telecath.core.errors import UserError
 from telecath.core.joints import DOF_NAMES, Forces, JointLimits, Joints
+from telecath.core.units import parse_positive_float
 
 
 @dataclass(frozen=True)
@@ -236,14 +239,10 @@ def add_arguments(parser) -> None:
 
 
 def _positive(text: str | None, flag: str) -> float | None:
-    from telecath.core.units import parse_positive_float
-
     return None if text is None else parse_positive_float(text, flag)
 
 
 def config_from_args(args, limits: JointLimits = JointLimits()) -> MechanismConfig:
-    from telecath.core.errors import UserError
-
     stroke = _positive(getattr(args, "stroke_mm", None), "--stroke-mm") or PAPER_STROKE_MM
     if stroke > 200:
         raise UserError(f"--stroke-mm: {stroke:g} mm is longer than the feeder (rack {137.8} mm)")
@@ -266,8 +265,6 @@ def follower_limits(args, limits: JointLimits = JointLimits()) -> JointLimits:
 
 def device_from_args(args, limits: JointLimits, fallback):
     """The mechanism (homed) in place of a plain lag follower, unless ``--follower-device lag``."""
-    from follower_site.sim_device import LagFollowerDevice
-
     if getattr(args, "follower_device", "mechanism") != "mechanism" or type(fallback) is not LagFollowerDevice:
         return fallback
     config = config_from_args(args, limits)

@@ -43,7 +43,7 @@ from __future__ import annotations
 import math
 import tomllib
 from bisect import bisect_right
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 
@@ -97,8 +97,6 @@ class Scenario:
     def with_repeat(self, repeat: int) -> "Scenario":
         if not (isinstance(repeat, int) and repeat >= 1):
             raise ScenarioError(f"{self.source or self.name}: repeat must be an integer >= 1, got {repeat!r}")
-        from dataclasses import replace
-
         return replace(self, repeat=repeat)
 
     def points(self) -> list[Joints]:

@@ -12,8 +12,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from sim.operator import _smooth as _ramp  # a -> b with a raised cosine over [t0, t1]
+from sim.scenario import ScenarioMotion, load_scenario
 from telecath.core.errors import UserError
-from telecath.core.joints import Joints
+from telecath.core.joints import JointLimits, Joints
 
 
 @dataclass(frozen=True)
@@ -97,9 +98,6 @@ def motion_by_name(name: str, what: str = "--operator") -> ScriptedMotion:
 def scenario_motion(name_or_path: str, limits=None, repeat: int | None = None) -> ScriptedMotion:
     """A scenario (``sim/scenario.py``: built-in name or TOML file) as a scripted motion, timed
     against the follower's speed limits ``limits`` (default: ``JointLimits()``)."""
-    from sim.scenario import ScenarioMotion, load_scenario
-    from telecath.core.joints import JointLimits
-
     scenario = load_scenario(name_or_path)
     if repeat is not None:
         scenario = scenario.with_repeat(repeat)

@@ -88,7 +88,7 @@ class KnobLoad:
 
     def __init__(self, radius_m: float = KNOB_RADIUS_M):
         self.radius_m = radius_m
-        try:
+        try:  # start-up: the catheter model (scipy) loads only when a contact is simulated, not with sim.tissue
             from sim.catheter import DEFAULT_KNOB, CatheterParams, knob_step
         except ImportError:  # the hook: no catheter model, no knob load
             self.available = False

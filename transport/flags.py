@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from telecath.core import keys
+from telecath.core.errors import UserError
 from telecath.core.units import parse_positive_float
 from transport.impairment import ImpairmentProfile, load_profile, profile_from_flags
 
@@ -58,8 +59,6 @@ def add_rate_argument(parser: argparse.ArgumentParser) -> None:
 def rate_from_args(args: argparse.Namespace) -> float:
     rate = parse_positive_float(args.rate, "--rate")
     if rate > 5000:
-        from telecath.core.errors import UserError
-
         raise UserError(f"--rate: {rate:g} Hz is above the supported 5000 Hz")
     return rate
 
@@ -70,6 +69,7 @@ def session_from_args(args: argparse.Namespace) -> str:
 
 def stderr_progress():
     """A rich progress bar on stderr (stdout stays for results, e.g. the JSON line)."""
+    # start-up: rich.progress loads only when a progress bar is drawn (most subcommands import this module)
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 

@@ -17,6 +17,7 @@ import random
 import threading
 import time
 import tomllib
+import traceback
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -200,8 +201,6 @@ class DelayLine:
             try:
                 callback(item)
             except Exception:  # a bad callback must not stop every other stream
-                import traceback
-
                 traceback.print_exc()
 
 

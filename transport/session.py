@@ -16,6 +16,7 @@ from pathlib import Path
 import zenoh
 
 from telecath.core.errors import UserError
+from telecath.core.units import parse_duration
 
 MODES = ("peer", "client", "router")
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/.+$")
@@ -133,8 +134,6 @@ def add_transport_arguments(parser: argparse.ArgumentParser, default_mode: str =
 
 
 def transport_from_args(args: argparse.Namespace) -> TransportConfig:
-    from telecath.core.units import parse_duration
-
     return TransportConfig(
         mode=args.mode,
         listen=tuple(args.listen),

@@ -17,7 +17,9 @@ from __future__ import annotations
 import math
 import threading
 import time
+import tomllib
 from dataclasses import dataclass
+from importlib import resources
 
 import numpy as np
 
@@ -242,9 +244,6 @@ KNOB_PARAMS_FILE = "knob_params.toml"
 
 def load_knob_params(path=None) -> KnobParams:
     """Knob parameters from a TOML file's ``[knob]`` table (default: the shipped ``sim/data/knob_params.toml``)."""
-    import tomllib
-    from importlib import resources
-
     if path is None:
         text = resources.files("sim").joinpath("data", KNOB_PARAMS_FILE).read_text(encoding="utf-8")
     else:

@@ -12,6 +12,7 @@ import importlib
 import inspect
 import sys
 
+from telecath import __version__
 from telecath.core.errors import UserError
 
 # name -> (module, one-line help)
@@ -62,8 +63,6 @@ def _selected_command(argv: list[str]) -> str | None:
 
 
 def _version() -> str:
-    from telecath import __version__
-
     return f"telecath {__version__}"
 
 

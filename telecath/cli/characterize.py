@@ -14,6 +14,9 @@ import json
 from importlib import resources
 from pathlib import Path
 
+from rich.console import Console
+from rich.table import Table
+
 from telecath.core.errors import UserError
 
 PAPER_DATA = "characterization_paper.csv"
@@ -46,6 +49,7 @@ def _read_data(path: str | None) -> tuple[str, str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    # start-up: the catheter model (scipy) loads only when characterize runs, not for --help
     from sim.catheter.characterization import CharacterizationDataError, characterize, parse_loading_csv
 
     text, source = _read_data(args.data)
@@ -64,9 +68,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _print_table(result) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
     table = Table(title="Catheter characterization (k = F/delta, E = k L^3 / (3 I))", padding=(0, 1))
     for header in (
         "Case",
@@ -105,10 +106,10 @@ def _print_table(result) -> None:
 
 def _plot(result, data, path: str) -> None:
     try:
-        import matplotlib
+        import matplotlib  # optional extra: plot
 
         matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        import matplotlib.pyplot as plt  # optional extra: plot
     except ImportError:
         raise UserError("--plot: needs matplotlib: pip install 'telecath[plot]'") from None
     force = [c.force_n for c in result.cases]

@@ -6,6 +6,8 @@ import argparse
 import signal
 import time
 
+from rich.console import Console
+
 from telecath.core.errors import UserError
 from telecath.core.loop import StopFlag
 from telecath.core.units import parse_duration, parse_positive_float
@@ -34,8 +36,6 @@ def run(args: argparse.Namespace) -> int:
     stop = StopFlag()
     signal.signal(signal.SIGINT, stop.set)
     signal.signal(signal.SIGTERM, stop.set)
-    from rich.console import Console  # start-up time: rich loads only when the view runs
-
     runner = DashboardRunner(observer, DashboardModel(session, time.monotonic()), console=Console(),
                              refresh_hz=refresh, screen=args.screen)
     try:

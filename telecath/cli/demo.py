@@ -19,12 +19,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import msgspec
+from rich.console import Console
+from rich.table import Table
 
+from sim.scripted import MOTIONS, motion_by_name
 from telecath.core.errors import UserError
 from telecath.core.status import (AnyStatus, FollowerStatus, FollowerSummary, LoopStatus, MasterStatus, MasterSummary,
                                   RttStatus, load_summary)
 from telecath.core.units import parse_duration
 from telecath.experiments.supervisor import SitePair
+from telecath.observe.observer import Observer
 from transport.flags import (
     add_impairment_arguments,
     add_rate_argument,
@@ -34,6 +38,7 @@ from transport.flags import (
     rate_from_args,
     session_from_args,
 )
+from transport.ports import free_tcp_port
 
 FAULT_KINDS = ("kill-master", "kill-follower", "freeze-master")
 _FAULT = re.compile(r"^(?P<kind>[a-z-]+)@(?P<at>.+)$")
@@ -63,8 +68,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the summary as one JSON object, the last stdout line")
     parser.add_argument("--fault", action="append", default=[], metavar="KIND@TIME",
                         help=f"inject a process fault: {', '.join(FAULT_KINDS)} (e.g. kill-master@3s)")
-    from sim.scripted import MOTIONS
-
     parser.add_argument("--operator", default="sweep", choices=sorted(MOTIONS), help="scripted operator (default sweep)")
     parser.add_argument("--watchdog", default="100ms", metavar="DURATION", help="follower watchdog (default 100ms)")
     parser.add_argument("--stroke-mm", metavar="MM", help="follower feeder cart stroke (default 102.8 mm)")
@@ -76,8 +79,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     session = session_from_args(args)
-    from sim.scripted import motion_by_name
-
     duration = parse_duration(args.duration or str(motion_by_name(args.operator).duration_s or 10), "--duration")
     if duration <= 0:
         raise UserError("--duration: must be > 0")
@@ -89,8 +90,6 @@ def run(args: argparse.Namespace) -> int:
     for fault in faults:
         if fault.at_s >= duration:
             raise UserError(f"--fault: {fault.kind}@{fault.at_s:g}s is not before the end (--duration {duration:g}s)")
-    from transport.ports import free_tcp_port
-
     port = args.port or free_tcp_port()
     if not 0 < port < 65536:
         raise UserError(f"--port: {port} is not a TCP port")
@@ -108,8 +107,6 @@ def run(args: argparse.Namespace) -> int:
                                  *(["--stroke-mm", args.stroke_mm] if args.stroke_mm else []))
             sites.start_master("--duration", str(duration), "--operator", args.operator,
                                "--summary", str(log_dir / "master.json"))
-            from telecath.observe.observer import Observer
-
             observer = Observer(session, endpoint, query_timeout_s=0.3)
             _watch(args, sites, observer, faults, t_fault, duration)
         finally:
@@ -131,6 +128,7 @@ def _watch(args: argparse.Namespace, sites: SitePair, observer, faults: list[Fau
     t_start = time.monotonic()
     runner = None
     if not args.headless:
+        # start-up: the live view (the dashboard, rich.live and panels) loads only without --headless
         from telecath.observe.dashboard import DashboardModel, DashboardRunner
 
         model = DashboardModel(observer.session, t_start, title="telecath demo")
@@ -255,9 +253,6 @@ def _summarize(log_dir: Path, last_status: dict[str, AnyStatus], t_fault: dict, 
 
 
 def _print_human(summary: dict) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
     console = Console()
     table = Table(title=f"telecath demo — session {summary['session']}", show_header=True)
     table.add_column("what")

@@ -10,7 +10,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-from sim.tissue import parse_wall_position, parse_wall_stiffness
+from follower_site.haptics import TRACE_FIELDS, ContactFollowerDevice, FollowerHaptics
+from follower_site.sim_device import LagFollowerDevice
+from master_site.haptic_device import HapticMasterDevice
+from master_site.haptics import MASTER_TRACE_FIELDS
+from sim.operator import ContactScript, ImpedanceOperator
+from sim.tissue import ContactEnvironment, TissueWall, parse_wall_position, parse_wall_stiffness
 from telecath.core.coupling import COUPLING_KINDS
 
 HAND_SCRIPTS = ("contact",)
@@ -40,9 +45,6 @@ def master_parts(args: argparse.Namespace, config, device):
     core = dataclasses.replace(config.core, coupling=args.coupling, rate_limit=args.rate_limit or args.hand is not None)
     config = dataclasses.replace(config, core=core, record_trace=bool(args.trace))
     if args.hand == "contact":
-        from master_site.haptic_device import HapticMasterDevice
-        from sim.operator import ContactScript, ImpedanceOperator
-
         wall = parse_wall_position(args.contact_at, "--contact-at")
         device = HapticMasterDevice(ImpedanceOperator(ContactScript(wall_mm=wall)))
     return config, device
@@ -50,13 +52,8 @@ def master_parts(args: argparse.Namespace, config, device):
 
 def follower_device(args: argparse.Namespace, limits):
     """The lag follower, or the lag follower against a tissue wall (``--wall-stiffness``)."""
-    from follower_site.haptics import ContactFollowerDevice
-    from follower_site.sim_device import LagFollowerDevice
-
     if args.wall_stiffness is None:
         return LagFollowerDevice(limits=limits)
-    from sim.tissue import ContactEnvironment, TissueWall
-
     wall = TissueWall(position_mm=parse_wall_position(args.wall_position, "--wall-position"),
                       stiffness_n_per_m=parse_wall_stiffness(args.wall_stiffness))
     return ContactFollowerDevice(ContactEnvironment(wall=wall), limits=limits)
@@ -64,8 +61,6 @@ def follower_device(args: argparse.Namespace, limits):
 
 def follower_haptics(args: argparse.Namespace, device, rate_hz: float):
     """The coupling's follower port planned for this device's servo (None: direct with no trace)."""
-    from follower_site.haptics import FollowerHaptics
-
     if args.coupling == "direct" and not args.trace:
         return None
     return FollowerHaptics(args.coupling, rate_hz=rate_hz, record=bool(args.trace),
@@ -76,10 +71,9 @@ def write_trace(args: argparse.Namespace, node) -> None:
     """Write the site's trace (``--trace``) as .npz: one array per field."""
     if not getattr(args, "trace", None):
         return
+    # start-up: only --trace needs these (`telecath master` loads no numpy, the follower no master_site.site)
     import numpy as np
 
-    from follower_site.haptics import TRACE_FIELDS
-    from master_site.haptics import MASTER_TRACE_FIELDS
     from master_site.site import MasterSite
 
     if isinstance(node, MasterSite):

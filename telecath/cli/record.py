@@ -16,14 +16,14 @@ import threading
 import time
 
 from telecath.core.errors import UserError
+from telecath.core.units import parse_duration
+from transport.flags import add_session_argument, session_from_args
+from transport.session import add_transport_arguments, open_session, transport_from_args
 
 PROGRESS_PERIOD_S = 1.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from transport.flags import add_session_argument
-    from transport.session import add_transport_arguments
-
     add_session_argument(parser)
     parser.add_argument("--out", required=True, metavar="FILE.mcap", help="MCAP file to write")
     parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
@@ -39,10 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from telecath.core.units import parse_duration
-    from telecath.observe.recording import SessionRecorder
-    from transport.flags import session_from_args
-    from transport.session import open_session, transport_from_args
+    from telecath.observe.recording import SessionRecorder  # start-up: mcap loads when recording, not for --help
 
     session = session_from_args(args)
     duration = parse_duration(args.duration, "--duration") if args.duration is not None else None

@@ -13,12 +13,17 @@ import argparse
 import json
 import sys
 
+from rich.console import Console
+from rich.table import Table
+
+from telecath.cli.record import require_endpoint, stop_on_signals
+from telecath.core import keys
 from telecath.core.errors import UserError
+from telecath.core.units import parse_duration, parse_positive_float
+from transport.session import add_transport_arguments, open_session, transport_from_args
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from transport.session import add_transport_arguments
-
     parser.add_argument("file", metavar="FILE.mcap", help="a recording from telecath record or an experiment")
     what = parser.add_mutually_exclusive_group()
     what.add_argument("--summary", action="store_true", help="print what the file holds (default)")
@@ -35,8 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from telecath.core.units import parse_positive_float
-    from telecath.observe.recording import Recording, repair, summarize
+    from telecath.observe.recording import Recording, repair, summarize  # start-up: mcap, not for --help
 
     Recording(args.file)  # a clear error for a missing file before anything else
     speed = parse_positive_float(args.speed, "--speed")
@@ -56,9 +60,6 @@ def _print_summary(summary: dict, as_json: bool, header: str | None = None) -> N
     if as_json:
         print(json.dumps(summary))
         return
-    from rich.console import Console
-    from rich.table import Table
-
     console = Console()
     if not console.is_terminal:
         console = Console(width=max(console.width, 132))
@@ -87,13 +88,10 @@ def _print_summary(summary: dict, as_json: bool, header: str | None = None) -> N
 
 
 def _publish(args: argparse.Namespace, speed: float) -> int:
+    # start-up: rich.progress only for --publish; mcap (recording) not for --help
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from telecath.cli.record import require_endpoint, stop_on_signals
-    from telecath.core import keys
-    from telecath.core.units import parse_duration
     from telecath.observe.recording import live_sites, publish_recording, summarize
-    from transport.session import open_session, transport_from_args
 
     wait_s = parse_duration(args.wait_subscribers, "--wait-subscribers")
     summary = summarize(args.file)
@@ -128,6 +126,4 @@ def _publish(args: argparse.Namespace, speed: float) -> int:
 
 
 def _stderr_console():
-    from rich.console import Console
-
     return Console(stderr=True)

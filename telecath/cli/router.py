@@ -7,6 +7,7 @@ import signal
 import sys
 
 from telecath.core.loop import StopFlag
+from telecath.core.units import parse_duration
 from transport.session import add_transport_arguments, open_session, transport_from_args
 
 
@@ -16,8 +17,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from telecath.core.units import parse_duration
-
     if not args.listen and not args.zenoh_config:
         args.listen = ["tcp/0.0.0.0:7447"]
     transport = transport_from_args(args)

@@ -11,10 +11,14 @@ from __future__ import annotations
 import argparse
 import json
 import signal
+import subprocess
 import sys
 import threading
 
+from sim.scripted import MOTIONS, motion_by_name, scenario_motion
+from telecath.cli import haptic_setup
 from telecath.core.errors import UserError
+from telecath.core.joints import JointLimits, Joints
 from telecath.core.loop import StopFlag
 from telecath.core.status import encode_json
 from telecath.core.units import parse_duration
@@ -26,6 +30,7 @@ from transport.flags import (
     rate_from_args,
     session_from_args,
 )
+from transport.runtime import SiteRuntime
 from transport.session import add_transport_arguments, transport_from_args
 
 SITE_SWITCH_INTERVAL_S = 0.0005
@@ -42,8 +47,6 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
                         help="show the live dashboard in this terminal (a separate process, read-only)")
     parser.add_argument("--events", action="store_true", help="print JSON event lines (ready, stopped) on stdout")
     if name == "master":
-        from sim.scripted import MOTIONS
-
         parser.add_argument("--operator", default="sweep", choices=sorted(MOTIONS),
                             help="scripted operator motion (default sweep)")
         parser.add_argument("--scenario", metavar="NAME|FILE.toml",
@@ -61,22 +64,17 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
         parser.add_argument("--max-age", metavar="DURATION",
                             help="drop commands older than this relative to the freshest (default: --watchdog)")
         parser.add_argument("--record-apply", action="store_true", help=argparse.SUPPRESS)
-        from follower_site.mechanism_device import add_arguments as add_mechanism_arguments
+        # start-up: the follower's mechanism and catheter modules (numpy) load only for `telecath follower`
+        from follower_site import catheter_sim, mechanism_device
 
-        add_mechanism_arguments(parser)
-        from follower_site.catheter_sim import add_arguments as add_catheter_arguments
-
-        add_catheter_arguments(parser)
+        mechanism_device.add_arguments(parser)
+        catheter_sim.add_arguments(parser)
     add_transport_arguments(parser)
     add_impairment_arguments(parser)
-    from telecath.cli.haptic_setup import add_site_arguments
-
-    add_site_arguments(parser, name)
+    haptic_setup.add_site_arguments(parser, name)
 
 
 def _parse_scale(text: str, flag: str = "--scale"):
-    from telecath.core.joints import Joints
-
     parts = text.split(",")
     try:
         values = [float(p) for p in parts]
@@ -89,12 +87,8 @@ def _parse_scale(text: str, flag: str = "--scale"):
 
 def _master_motion(args: argparse.Namespace):
     """The scripted operator: ``--scenario`` (timed against ``--scenario-speed``) or ``--operator``."""
-    from sim.scripted import motion_by_name, scenario_motion
-
     if not args.scenario:
         return motion_by_name(args.operator)
-    from telecath.core.joints import JointLimits
-
     limits = JointLimits()
     if args.scenario_speed:
         limits = JointLimits(max_speed=_parse_scale(args.scenario_speed, "--scenario-speed"))
@@ -104,9 +98,6 @@ def _master_motion(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    from telecath.cli import haptic_setup
-    from transport.runtime import SiteRuntime
-
     # The loop thread sleeps most of each period; when it wakes while a Zenoh callback or a
     # status query holds the GIL, it waits up to the switch interval (5 ms by default).
     sys.setswitchinterval(SITE_SWITCH_INTERVAL_S)
@@ -117,8 +108,9 @@ def run(args: argparse.Namespace) -> int:
     profile = profile_from_args(args)
     transport = transport_from_args(args)
     if site == "master":
-        from master_site.sim_device import ScriptedMasterDevice
+        # start-up: `telecath master` and `telecath follower` share this module; each loads only its own site
         from master_site.core import MasterCoreConfig
+        from master_site.sim_device import ScriptedMasterDevice
         from master_site.site import MasterConfig, MasterSite
 
         config = MasterConfig(core=MasterCoreConfig(rate_hz=rate, scale=_parse_scale(args.scale)),
@@ -128,16 +120,16 @@ def run(args: argparse.Namespace) -> int:
         runtime = SiteRuntime("master", session, transport, profile)
         node = MasterSite(runtime, device, config, session_id=args.session_id)
     else:
-        from follower_site.safety import SafetyConfig
+        # start-up: the follower's own site (numpy), not loaded by `telecath master`
+        from follower_site import catheter_sim, mechanism_device
         from follower_site.core import FollowerCoreConfig
+        from follower_site.safety import SafetyConfig
         from follower_site.site import FollowerConfig, FollowerSite
 
         watchdog = parse_duration(args.watchdog, "--watchdog")
         if watchdog <= 0:
             raise UserError("--watchdog: must be > 0")
         max_age = parse_duration(args.max_age, "--max-age") if args.max_age else watchdog
-        from follower_site import mechanism_device
-
         safety = SafetyConfig(watchdog_s=watchdog, max_age_s=max_age, limits=mechanism_device.follower_limits(args))
         config = FollowerConfig(rate_hz=rate, core=FollowerCoreConfig(safety=safety),
                                 record_apply_times=args.record_apply)
@@ -145,8 +137,6 @@ def run(args: argparse.Namespace) -> int:
         device = mechanism_device.device_from_args(args, safety.limits, device)  # homes the feeder
         haptics = haptic_setup.follower_haptics(args, device, rate)
         runtime = SiteRuntime("follower", session, transport, profile)
-        from follower_site import catheter_sim
-
         node = FollowerSite(runtime, device, config, haptics=haptics, catheter=catheter_sim.from_args(args))
 
     viewer = _start_dashboard(session, transport) if args.dashboard and not args.headless else None
@@ -186,8 +176,6 @@ def _start_dashboard(session: str, transport):
 
     A process of its own: rendering never competes with the control loop for the GIL.
     """
-    import subprocess
-
     endpoints = [ep.replace("0.0.0.0", "127.0.0.1") for ep in transport.listen] or list(transport.connect)
     if not endpoints:
         raise UserError("--dashboard needs --listen or --connect so the dashboard can reach this site")

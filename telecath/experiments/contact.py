@@ -16,6 +16,11 @@ import math
 import tempfile
 from pathlib import Path
 
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from sim.operator import ContactScript
 from sim.tissue import parse_wall_position, parse_wall_stiffness
 from telecath.core.coupling import COUPLING_KINDS
 from telecath.core.errors import UserError
@@ -32,6 +37,7 @@ from transport.flags import (
     session_from_args,
     stderr_progress,
 )
+from transport.ports import free_tcp_port
 
 # The verdict (docs/coupling.md): while the hand holds still, the follower's oscillation in
 # the late window must either be small (below STABLE_AMPLITUDE_MM RMS, i.e. 0.1 N RMS at
@@ -83,8 +89,6 @@ def run_contact(args: argparse.Namespace) -> int:
     max_age = parse_duration(args.max_age, "--max-age") if args.max_age else watchdog + 6.0 * jitter
     if args.lockstep:
         return _run_contact_lockstep(args, rate, profile, stiffness, wall, duration)
-    from transport.ports import free_tcp_port
-
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     log_dir = Path(args.keep_logs) if args.keep_logs else Path(tempfile.mkdtemp(prefix="telecath-contact-"))
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -114,8 +118,7 @@ def run_contact(args: argparse.Namespace) -> int:
 def _run_contact_lockstep(args: argparse.Namespace, rate: float, profile, stiffness: float, wall: float,
                           duration: float) -> int:
     """``--lockstep``: the same script and metrics from :func:`telecath.experiments.lockstep.simulate_contact`."""
-    import numpy as np
-
+    # start-up: the lockstep simulator (both site cores) loads only for --lockstep
     from telecath.experiments.lockstep import ContactRun, simulate_contact
 
     run = ContactRun(coupling=args.coupling, m2f=profile.spec_for("master_to_follower", "command"),
@@ -150,8 +153,6 @@ def _report_contact(args: argparse.Namespace, result: dict, stiffness: float, wa
 
 def _detrended_rms(t, x) -> float | None:
     """RMS of x after removing its best quadratic in t (the slow motion), or None if too short."""
-    import numpy as np
-
     if len(t) < 10:
         return None
     tt = t - t.mean()
@@ -161,8 +162,6 @@ def _detrended_rms(t, x) -> float | None:
 
 def analyze_contact(log_dir: Path, wall_mm: float, delay_m2f_s: float) -> dict:
     """The contact experiment's metrics from the two sites' traces (see docs/coupling.md)."""
-    import numpy as np
-
     try:
         m = dict(np.load(log_dir / "master.npz"))
         f = dict(np.load(log_dir / "follower.npz"))
@@ -177,10 +176,6 @@ def analyze_contact(log_dir: Path, wall_mm: float, delay_m2f_s: float) -> dict:
 def analyze_traces(m: dict, f: dict, wall_mm: float, delay_m2f_s: float) -> dict:
     """The metrics from a master and a follower trace (dicts of arrays, one clock; see
     ``MASTER_TRACE_FIELDS`` and ``follower_site.haptics.TRACE_FIELDS``). ValueError if unusable."""
-    import numpy as np
-
-    from sim.operator import ContactScript
-
     if len(m["t"]) < 100 or len(f["t"]) < 100:
         raise ValueError("traces too short")
     script = ContactScript(wall_mm=wall_mm)
@@ -254,9 +249,6 @@ def analyze_traces(m: dict, f: dict, wall_mm: float, delay_m2f_s: float) -> dict
 
 
 def _print_contact(result: dict) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
     table = Table(title=f"telecath experiment contact — {result['coupling']}, {result['impairment']}")
     table.add_column("metric")
     table.add_column("value")

@@ -48,7 +48,7 @@ def time_aligned_errors(measured, desired) -> dict[str, dict]:
 
 def nearest_on_path(points_2d: np.ndarray, path_2d: np.ndarray) -> np.ndarray:
     """For each point (n, 2) the vector to the nearest vertex of the path (m, 2): (n, 2) point - nearest."""
-    from scipy.spatial import cKDTree
+    from scipy.spatial import cKDTree  # start-up: scipy (~0.5 s) only when a run is analyzed
 
     if len(path_2d) == 0:
         raise ValueError("the desired path is empty")
@@ -65,7 +65,7 @@ def path_errors(measured, path) -> dict[str, dict]:
         cols = list(axes)
         out[plane] = mee_mae(nearest_on_path(m[:, cols], p[:, cols]) if len(m) else np.zeros((0, 2)))
     if len(m):
-        from scipy.spatial import cKDTree
+        from scipy.spatial import cKDTree  # start-up: scipy (~0.5 s) only when a run is analyzed
 
         dist, _ = cKDTree(p).query(m)
         out["3d"] = {"mee_cm": float(np.mean(dist))}

@@ -8,9 +8,14 @@ they are skipped with a note in the report and on stderr, never an error.
 from __future__ import annotations
 
 import csv
+import json
 import math
 import sys
 from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
 
 from telecath.experiments.metrics import PLANES, mean_over_planes
 
@@ -228,10 +233,10 @@ PLOT_MISSING = ("figures skipped: matplotlib is not installed; `pip install 'tel
 
 def _matplotlib():
     try:
-        import matplotlib
+        import matplotlib  # optional extra: plot
 
         matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        import matplotlib.pyplot as plt  # optional extra: plot
     except ImportError:
         return None
     return plt
@@ -239,8 +244,6 @@ def _matplotlib():
 
 def path_figure(plt, name: str, plot: dict, path_png: Path) -> None:
     """Desired path against every run in the x-y, x-z and y-z planes (the paper's fig:OL layout)."""
-    import numpy as np
-
     fig, axs = plt.subplots(1, 3, figsize=(13, 4.2))
     desired, measured, repeat = plot["path"], plot["measured"], plot["repeat"]
     for ax, (plane, (a, b)) in zip(axs, PLANES.items()):
@@ -294,8 +297,6 @@ def sweep_figure(plt, summary: dict, path_png: Path) -> None:
 
 def write_all(out: Path, results: list[dict], axes, summary: dict, plots: bool = True) -> list[str]:
     """Write report.md, the CSVs, summary.json and (if possible) the figures; returns the figure paths."""
-    import json
-
     figures: list[str] = []
     note = None
     plt = _matplotlib() if plots else None
@@ -321,9 +322,6 @@ def write_all(out: Path, results: list[dict], axes, summary: dict, plots: bool =
 
 
 def print_summary(summary: dict) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
     console = Console()
     if summary["paths"]:
         table = Table(title="path tracking (cm): ours time-aligned / path vs. paper")

@@ -16,10 +16,17 @@ The dashboard publishes nothing: it only queries ``telecath/<session>/*/status``
 from __future__ import annotations
 
 import math
+import os
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass
+
+from rich.console import Console, Group
+from rich.live import Live
+from rich.panel import Panel
+from rich.table import Table
+from rich.text import Text
 
 from telecath.core.errors import UserError
 from telecath.core.status import AnyStatus, MasterStatus, NamedForces, NamedJoints, RttStatus
@@ -174,10 +181,6 @@ MODE_STYLE = {"ENGAGED": "bold green", "ENGAGING": "green", "CLUTCH": "yellow", 
 
 
 def _site_panel(site: str, status: AnyStatus | None, age: float | None, narrow: bool):
-    from rich.panel import Panel
-    from rich.table import Table
-    from rich.text import Text
-
     if status is None or age is None:
         return Panel(Text("no data yet", style="dim italic"), title=site, border_style="dim")
     table = Table.grid(padding=(0, 1))
@@ -212,9 +215,6 @@ def _site_rows(status: AnyStatus) -> list[tuple[str, str]]:
 
 
 def _link_panel(snapshot: Snapshot, width: int):
-    from rich.panel import Panel
-    from rich.table import Table
-
     wide = width >= 110
     columns = ["direction", "stream", "rate Hz", "loss", "jitter ms"] + (["dups", "reord", "impairment"] if wide else [])
     table = Table(expand=True, show_edge=False, pad_edge=False)
@@ -246,15 +246,10 @@ def _link_panel(snapshot: Snapshot, width: int):
     rows.add_row("track |ΔT|", sparkline(snapshot.error_history, spark_width) or "no data")
     drops = {f"{site}:{reason}": n for site, s in snapshot.status.items() for reason, n in _drops(s).items()}
     rows.add_row("drops", "  ".join(f"{k} {v}" for k, v in sorted(drops.items())) or "none")
-    from rich.console import Group
-
     return Panel(Group(table, rows), title="link", border_style="blue")
 
 
 def _alerts_panel(snapshot: Snapshot, lines: int):
-    from rich.panel import Panel
-    from rich.text import Text
-
     text = Text()
     style = {"info": "cyan", "warn": "yellow", "error": "bold red"}
     for alert in snapshot.alerts[-lines:]:
@@ -267,10 +262,6 @@ def _alerts_panel(snapshot: Snapshot, lines: int):
 
 def render(snapshot: Snapshot, width: int = 120):
     """The whole dashboard as a rich renderable, laid out for ``width`` columns."""
-    from rich.console import Group
-    from rich.table import Table
-    from rich.text import Text
-
     header = Text()
     header.append(f"{snapshot.title}", style="bold")
     header.append(f"  session {snapshot.session}", style="cyan")
@@ -298,8 +289,6 @@ DASHBOARD_NICENESS = 10
 
 def _lower_priority() -> None:
     """Yield the CPU to control loops sharing this machine (drawing is never urgent)."""
-    import os
-
     try:
         if os.nice(0) < DASHBOARD_NICENESS:
             os.nice(DASHBOARD_NICENESS - os.nice(0))
@@ -314,8 +303,6 @@ class DashboardRunner:
                  screen: bool = False, clock=time.monotonic):
         if not 0 < refresh_hz <= MAX_REFRESH_HZ:
             raise UserError(f"--refresh: must be in (0, {MAX_REFRESH_HZ:g}] Hz, got {refresh_hz:g}")
-        from rich.console import Console
-
         self.observer = observer
         self.model = model
         self.console = console or Console(stderr=True)
@@ -347,8 +334,6 @@ class DashboardRunner:
         return render(snapshot, self.console.size.width)
 
     def _run(self) -> None:
-        from rich.live import Live
-
         with Live(self._renderable(), console=self.console, screen=self.screen, auto_refresh=False,
                   transient=False) as live:
             while not self._stop.is_set():

@@ -21,6 +21,7 @@ timestamp when it carries one (else the receive time); both ns since the UNIX ep
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import threading
 import time
@@ -31,10 +32,16 @@ from pathlib import Path
 
 import msgspec
 import zenoh
+from mcap.exceptions import EndOfFile, McapError
+from mcap.records import Channel, Footer, Header, Message, Metadata
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
 
+from telecath import __version__
 from telecath.core import keys
 from telecath.core.errors import UserError
-from telecath.core.messages import STREAM_TYPES, decoder_for
+from telecath.core.messages import PROTOCOL_VERSION, STREAM_TYPES, decoder_for
+from transport.link import STREAM_QOS
 
 KIND_SAMPLE = "sample"  # a publication on a stream key
 KIND_STATUS = "status"  # a status queryable's reply (JSON)
@@ -152,22 +159,20 @@ class SessionRecorder:
         self.close()
 
     def start(self) -> "SessionRecorder":
-        from mcap.writer import CompressionType, Writer
-
         compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
         try:
             self._file = open(self.path, "wb")
         except OSError as exc:
             raise UserError(f"{self.path}: cannot write: {exc.strerror}") from None
         self._writer = Writer(self._file, compression=compression[self._compression])
-        self._writer.start(profile=PROFILE, library=f"telecath {_telecath_version()} (mcap-python)")
+        self._writer.start(profile=PROFILE, library=f"telecath {__version__} (mcap-python)")
         self.started_ns = time.time_ns()
         self._writer.add_metadata(RECORDING_METADATA, {
             "session": self.session_name,
             "started_unix_ns": str(self.started_ns),
             "zid": str(self.zenoh.zid()),
             "flush_interval_s": repr(self.flush_interval_s),
-            "protocol_version": str(_protocol_version()),
+            "protocol_version": str(PROTOCOL_VERSION),
         })
         self._writer.flush()
         writer_thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
@@ -327,18 +332,6 @@ class SessionRecorder:
         return channel_id
 
 
-def _telecath_version() -> str:
-    from telecath import __version__
-
-    return __version__
-
-
-def _protocol_version() -> int:
-    from telecath.core.messages import PROTOCOL_VERSION
-
-    return PROTOCOL_VERSION
-
-
 # ----------------------------------------------------------------------------- reading
 
 @dataclass(frozen=True)
@@ -378,10 +371,6 @@ class Recording:
         self.info = RecordingInfo()
 
     def __iter__(self) -> Iterator[RecordedMessage]:
-        from mcap.exceptions import EndOfFile, McapError
-        from mcap.records import Channel, Footer, Header, Message, Metadata
-        from mcap.stream_reader import StreamReader
-
         channels: dict[int, Channel] = {}
         with open(self.path, "rb") as f:
             records = StreamReader(_ExactReads(f), validate_crcs=True).records
@@ -430,8 +419,6 @@ class _ExactReads:
         self._f = f
 
     def read(self, n: int = -1) -> bytes:
-        from mcap.exceptions import EndOfFile
-
         data = self._f.read(n)
         if n is not None and 0 <= n != len(data):
             raise EndOfFile()
@@ -494,22 +481,18 @@ def summarize(path: str | Path) -> dict:
 
 
 def _iso(ns: int) -> str:
-    import datetime as dt
-
     return dt.datetime.fromtimestamp(ns / 1e9, tz=dt.timezone.utc).isoformat(timespec="microseconds")
 
 
 def repair(src: str | Path, dst: str | Path) -> dict:
     """Rewrite a (possibly truncated) recording as a finished MCAP file; returns its :func:`summarize`."""
-    from mcap.writer import Writer
-
     src, dst = Path(src), Path(dst)
     if src.resolve() == dst.resolve():
         raise UserError("--repair: the output must be another file than the input")
     recording = read_recording(src)
     with open(dst, "wb") as f:
         writer = Writer(f)
-        writer.start(profile=PROFILE, library=f"telecath {_telecath_version()} (repaired)")
+        writer.start(profile=PROFILE, library=f"telecath {__version__} (repaired)")
         channels: dict[str, int] = {}
         schemas: dict[str, int] = {}
         sequence: dict[int, int] = {}
@@ -564,8 +547,6 @@ def publish_recording(zenoh_session, path: str | Path, target_session: str | Non
     subscriber before the first message. ``on_progress(done, total)`` is called now and then.
     Returns counts: ``published``, ``total``, ``per_topic``, ``wall_s``, ``stopped``.
     """
-    from transport.link import STREAM_QOS
-
     if not (speed > 0 and speed < float("inf")):
         raise UserError(f"--speed: must be a finite number > 0, got {speed!r}")
     if target_session is not None:
