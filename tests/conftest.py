@@ -83,3 +83,29 @@ class SiteProcess:
         if self.proc.poll() is None:
             self.proc.kill()
             self.proc.wait(timeout=10)
+
+
+# A short path scenario (R 0 -> 90 -> 0 at T 10 mm, B 25 deg) for the path experiment tests.
+SHORT_SCENARIO = """
+name = "short"
+kind = "path"
+repeat = 1
+lead_in_s = 0.5
+[mocap]
+noise_cm = 0.03
+[[setup]]
+to = [10, 0, 25]
+[[cycle]]
+to = [10, 90, 25]
+[[cycle]]
+to = [10, 0, 25]
+[[teardown]]
+to = [0, 0, 0]
+"""
+
+
+@pytest.fixture
+def short_scenario(tmp_path):
+    path = tmp_path / "short.toml"
+    path.write_text(SHORT_SCENARIO)
+    return path

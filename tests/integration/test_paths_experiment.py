@@ -18,29 +18,6 @@ from tests.conftest import last_json_line, run_cli
 pytestmark = pytest.mark.integration
 
 # R 0 -> 90 -> 0 at T 10 mm, B 25 deg: about 7 s of motion per run
-SHORT = """
-name = "short"
-kind = "path"
-repeat = 1
-lead_in_s = 0.5
-[mocap]
-noise_cm = 0.03
-[[setup]]
-to = [10, 0, 25]
-[[cycle]]
-to = [10, 90, 25]
-[[cycle]]
-to = [10, 0, 25]
-[[teardown]]
-to = [0, 0, 0]
-"""
-
-
-@pytest.fixture
-def short_scenario(tmp_path):
-    path = tmp_path / "short.toml"
-    path.write_text(SHORT)
-    return path
 
 
 @pytest.mark.slow

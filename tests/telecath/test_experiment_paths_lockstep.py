@@ -17,22 +17,7 @@ from telecath.experiments.paths_lockstep import LockstepJob, run_lockstep
 from transport.impairment import profile_from_flags
 
 # R 0 -> 90 -> 0 at T 10 mm, B 25 deg (as tests/integration/test_paths_experiment.py): about 8 s simulated
-SHORT = """
-name = "short"
-kind = "path"
-repeat = 1
-lead_in_s = 0.5
-[mocap]
-noise_cm = 0.03
-[[setup]]
-to = [10, 0, 25]
-[[cycle]]
-to = [10, 90, 25]
-[[cycle]]
-to = [10, 0, 25]
-[[teardown]]
-to = [0, 0, 0]
-"""
+
 # R 0 -> 45 -> 0 at T 5 mm, B 15 deg: about 4 s simulated
 TINY = """
 name = "tiny"
@@ -46,13 +31,6 @@ to = [5, 45, 15]
 [[cycle]]
 to = [5, 0, 15]
 """
-
-
-@pytest.fixture
-def short_scenario(tmp_path):
-    path = tmp_path / "short.toml"
-    path.write_text(SHORT)
-    return path
 
 
 @pytest.fixture
