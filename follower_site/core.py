@@ -85,11 +85,13 @@ class FollowerCore:
     """The follower site's state machine and everything it decides. Pure: times are passed in."""
 
     def __init__(self, config: FollowerCoreConfig = FollowerCoreConfig(), haptics: FollowerHaptics | None = None,
-                 mechanism: bool = False):
+                 mechanism: bool = False, instance_id: str = ""):
         """haptics: the coupling's follower port (None: setpoints as sent); mechanism: the device
-        reports latched faults in its reading and can resume."""
+        reports latched faults in its reading and can resume; instance_id: this follower process
+        (random per start: it engages only on commands indexed against it)."""
         self.config = config
-        self.gate = CommandGate(config.safety)
+        self.instance_id = instance_id
+        self.gate = CommandGate(config.safety, instance_id)
         self.haptics = haptics
         self.mechanism = mechanism
         self.machine: ModeMachine[Mode] = ModeMachine("follower", Mode.IDLE, TRANSITIONS, {
@@ -128,9 +130,10 @@ class FollowerCore:
         return self.gate.engage_epoch
 
     def master_alive(self, session_id: str, now: float) -> bool:
-        """Its liveliness token is present, or it sent a valid command within ``alive_grace_s``."""
-        if self._alive.get(session_id):
-            return True
+        """The bound master sent a valid command within ``alive_grace_s`` and its liveliness token,
+        if one was seen, has not gone (a token alone, squatted or stale, keeps nobody bound)."""
+        if self._alive.get(session_id) is False:
+            return False
         last = self.gate.last_valid_at
         return last is not None and now - last < self.config.alive_grace_s
 
@@ -238,7 +241,8 @@ class FollowerCore:
         return Feedback(session_id=self.gate.bound_session or "", seq=self._feedback_seq, t_send=now,
                         force=reading.force, measured=reading.measured, command_seq=self.applied_seq, mode=self.mode,
                         engage_epoch=self.gate.engage_epoch,
-                        coupling=self.haptics.packet() if self.haptics is not None else None)
+                        coupling=self.haptics.packet() if self.haptics is not None else None,
+                        follower_id=self.instance_id)
 
     def tracking_error_rms(self) -> dict[str, float | None]:
         """RMS of (setpoint - measured) per DOF over the ENGAGED ticks (interface units)."""

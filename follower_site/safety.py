@@ -29,6 +29,7 @@ DROP_REASONS = (
     "needs_reengage",   # follower is in HOLD: only a new engage epoch may leave it
     "old_epoch",        # from the bound master but an engage epoch older than the current one
     "retired_session",  # from a master session that was bound before and replaced: never again
+    "other_follower",   # an engage indexed against another follower process (this one restarted since)
     "not_engaged",      # no master bound and the command does not engage
     "fault",            # the follower is in FAULT: nothing is acted on until it restarts
 )
@@ -83,8 +84,9 @@ class CommandGate:
     transit reference) and counts drops by reason; the follower core owns the mode and passes it in.
     """
 
-    def __init__(self, config: SafetyConfig):
+    def __init__(self, config: SafetyConfig, follower_id: str = ""):
         self.config = config
+        self.follower_id = follower_id
         self.bound_session: str | None = None
         self.engage_epoch = 0
         self.last_seq = 0
@@ -110,7 +112,8 @@ class CommandGate:
             return self.drop("not_finite")
         new_session = cmd.session_id != self.bound_session
         if new_session:
-            if self.bound_session is not None and master_alive(self.bound_session):
+            if self.bound_session is not None and (mode in (Mode.ENGAGED, Mode.CLUTCH)
+                                                   or master_alive(self.bound_session)):
                 return self.drop("wrong_session")
             if cmd.session_id in self._retired:
                 return self.drop("retired_session")
@@ -133,6 +136,8 @@ class CommandGate:
         if mode == Mode.HOLD and cmd.engaged and not new_session and cmd.engage_epoch <= self.engage_epoch:
             return self.drop("needs_reengage")
         if engaging:
+            if cmd.follower_id != self.follower_id:
+                return self.drop("other_follower")
             if _exceeds(cmd.setpoint - measured, cfg.max_engage_jump):
                 return self.drop("jump")
         elif cmd.engaged and self._implied_over_speed(cmd):

@@ -20,7 +20,7 @@ from telecath.core.loop import LoopTimer, Periodic, StopFlag, run_fixed_rate
 from telecath.core.messages import FeederState, FollowerState, MasterCommand
 from telecath.core.status import (FollowerStatus, FollowerSummary, LoopStatus)
 from transport.mailbox import Mailbox
-from transport.runtime import SiteRuntime
+from transport.runtime import SiteRuntime, new_session_id
 
 MAILBOX_SIZE = 256
 
@@ -46,7 +46,9 @@ class FollowerSite:
         self.config = config
         # a device with a feeder (follower_site.mechanism_device) reports its phase and faults
         self._mechanism = device if isinstance(device, MechanismReporting) else None
-        self.core = FollowerCore(config.core, haptics=haptics, mechanism=self._mechanism is not None)
+        self.instance_id = new_session_id()  # this process: a restarted follower engages only on a new engage
+        self.core = FollowerCore(config.core, haptics=haptics, mechanism=self._mechanism is not None,
+                                 instance_id=self.instance_id)
         self._mailbox: Mailbox[tuple[MasterCommand, float]] = Mailbox(
             MAILBOX_SIZE, lambda: runtime.link.drops.add("command:mailbox_full"))
         self._presence: Mailbox[tuple[str, bool]] = Mailbox(MAILBOX_SIZE)
@@ -63,7 +65,7 @@ class FollowerSite:
         self.tip_pub = TipPublisher(link) if catheter is not None else None
         self._liveliness_sub = runtime.zenoh.liveliness().declare_subscriber(
             keys.liveliness_pattern(runtime.session_name, "master"), self._on_master_liveliness, history=True)
-        runtime.declare_alive("follower")
+        runtime.declare_alive(self.instance_id)
         runtime.loop_status = lambda: LoopStatus(**self.timer.summary())
 
     @property

@@ -61,7 +61,7 @@ class MasterCoreConfig:
     scale: Joints = Joints(1.0, 1.0, 1.0)  # follower = scale * master (per DOF), 1:1 by default
     auto_reengage_s: float | None = 0.25  # simulated operator: re-press the pedal this long after a follower HOLD
     feedback_timeout_s: float = 0.2  # older feedback renders no force and does not index an engage
-    lost_after_s: float = 0.5  # no feedback for this long: the follower is lost
+    lost_after_s: float = 0.25  # no feedback for this long (well past the follower's watchdog): lost
     engage_timeout_s: float = 1.0  # the follower must confirm an engage within this plus the round trip
     coupling: str = "direct"  # telecath.core.coupling.CouplingKind: direct | wave | tdpa
     coupling_params: tuple = DEFAULT_PARAMS
@@ -80,10 +80,12 @@ class MasterReading(msgspec.Struct, frozen=True):
 @dataclass
 class MasterInbox:
     """``feedback``: follower feedback that arrived since the last tick, with receive times (s);
-    ``rtt_s``: the measured round trip to the follower (None: not known yet)."""
+    ``rtt_s``: the measured round trip to the follower (None: not known yet); ``presence``: the
+    follower's liveliness token appearing (True) or going (False) since the last tick."""
 
     feedback: Sequence[tuple[Feedback, float]] = ()
     rtt_s: float | None = None
+    presence: Sequence[bool] = ()
 
 
 @dataclass
@@ -111,7 +113,8 @@ class MasterCore:
         self.seq = 0
         self.engage_epoch = 0
         self.setpoint = Joints()
-        self.feedback: tuple[Feedback, float] | None = None  # the newest of ours
+        self.follower_id = ""  # the follower process the current engage was indexed against
+        self.feedback: tuple[Feedback, float] | None = None  # the newest, whoever the follower is bound to
         self._reading = MasterReading(Joints())
         self._last_tick_at: float | None = None
         self._repressed = False  # the pedal went up and down again since FOLLOWER_HOLD was entered
@@ -141,7 +144,7 @@ class MasterCore:
         if reading.pedal and not self._pedal_was and self.mode == MasterMode.FOLLOWER_HOLD:
             self._repressed = True
         self._pedal_was = reading.pedal
-        self._transitions(now, reading, inbox.rtt_s or 0.0)
+        self._transitions(now, reading, inbox.rtt_s or 0.0, any(not alive for alive in inbox.presence))
         velocity = port_velocity = Joints()
         if self.sending:
             self.mapping, self.setpoint, velocity, port_velocity = mapping.step(
@@ -150,42 +153,52 @@ class MasterCore:
         command = MasterCommand(session_id=self.session_id, seq=self.seq, t_send=now, setpoint=self.setpoint,
                                 velocity=velocity, engaged=self.sending, clutch=not reading.pedal,
                                 engage_epoch=self.engage_epoch,
-                                coupling=packet_to_wire(self.coupling.kind, self.coupling.packets))
+                                coupling=packet_to_wire(self.coupling.kind, self.coupling.packets),
+                                follower_id=self.follower_id)
         return MasterOutput(command, self._render(now, port_velocity, dt, inbox.rtt_s), self.machine.take_events())
 
     def _take_feedback(self, arrived: Sequence[tuple[Feedback, float]]) -> None:
-        """Keep the newest feedback of ours (by seq; a follower restart starts its seq again)."""
+        """Keep the newest feedback (by seq; a restarted follower, with a new id, starts its seq again).
+
+        Feedback bound to another master still says where the follower is (a new master indexes on
+        it after a crash); only feedback bound to us confirms an engage, reports a HOLD or renders."""
         for fb, t_recv in arrived:
-            if fb.session_id not in (self.session_id, ""):
-                continue
             current = self.feedback
-            if current is None or fb.seq > current[0].seq or fb.session_id != current[0].session_id:
+            if current is None or fb.follower_id != current[0].follower_id or fb.seq > current[0].seq:
                 self.feedback = (fb, t_recv)
 
-    def _transitions(self, now: float, reading: MasterReading, rtt_s: float) -> None:
+    def _ours(self, fb: Feedback | None) -> bool:
+        return fb is not None and fb.session_id == self.session_id and fb.engage_epoch == self.engage_epoch
+
+    def _transitions(self, now: float, reading: MasterReading, rtt_s: float, follower_gone: bool) -> None:
         mode, cfg, go = self.mode, self.config, self.machine.go
         age = self.feedback_age(now)
         fresh = age is not None and age <= cfg.feedback_timeout_s
         if mode == MasterMode.FOLLOWER_LOST:
-            if fresh:
+            if fresh and not follower_gone:
                 go(now, MasterMode.FOLLOWER_HOLD, "follower_back")
             return
-        if mode != MasterMode.IDLE and age is not None and age > cfg.lost_after_s:
-            go(now, MasterMode.FOLLOWER_LOST, "feedback_timeout")
+        if mode != MasterMode.IDLE and (follower_gone or (age is not None and age > cfg.lost_after_s)):
+            go(now, MasterMode.FOLLOWER_LOST, "follower_gone" if follower_gone else "feedback_timeout")
             return
         if mode in SENDING:
-            fb = self.feedback[0] if self.feedback is not None else None
-            if not reading.pedal and all(cfg.pedal_dofs):
-                go(now, MasterMode.CLUTCH, "pedal_released")
-            elif fb is not None and fb.mode == Mode.HOLD and fb.engage_epoch == self.engage_epoch:
-                go(now, MasterMode.FOLLOWER_HOLD, "follower_hold")
-            elif mode == MasterMode.ENGAGING and fb is not None and fb.mode == Mode.ENGAGED \
-                    and fb.engage_epoch == self.engage_epoch:
-                go(now, MasterMode.ENGAGED, "follower_engaged")
-            elif mode == MasterMode.ENGAGING and now - self.machine.since > cfg.engage_timeout_s + rtt_s:
-                go(now, MasterMode.FOLLOWER_HOLD, "engage_timeout")
+            self._sending_transitions(now, reading, rtt_s)
         elif reading.pedal and fresh and self._may_engage(now):
             go(now, MasterMode.ENGAGING, "pedal_pressed" if mode != MasterMode.FOLLOWER_HOLD else "reengage")
+
+    def _sending_transitions(self, now: float, reading: MasterReading, rtt_s: float) -> None:
+        mode, cfg, go = self.mode, self.config, self.machine.go
+        fb = self.feedback[0] if self.feedback is not None else None
+        if not reading.pedal and all(cfg.pedal_dofs):
+            go(now, MasterMode.CLUTCH, "pedal_released")
+        elif fb is not None and fb.follower_id != self.follower_id:
+            go(now, MasterMode.FOLLOWER_HOLD, "follower_restarted")
+        elif self._ours(fb) and fb.mode == Mode.HOLD:
+            go(now, MasterMode.FOLLOWER_HOLD, "follower_hold")
+        elif mode == MasterMode.ENGAGING and self._ours(fb) and fb.mode == Mode.ENGAGED:
+            go(now, MasterMode.ENGAGED, "follower_engaged")
+        elif mode == MasterMode.ENGAGING and now - self.machine.since > cfg.engage_timeout_s + rtt_s:
+            go(now, MasterMode.FOLLOWER_HOLD, "engage_timeout")
 
     def _may_engage(self, now: float) -> bool:
         if self.mode != MasterMode.FOLLOWER_HOLD:
@@ -196,6 +209,7 @@ class MasterCore:
     def _enter_engaging(self, now: float, reason: str) -> None:
         """Index: the first engaged setpoint is exactly where the follower is."""
         self.engage_epoch += 1
+        self.follower_id = self.feedback[0].follower_id
         self.mapping = mapping.engage(self.mapping_config, self.mapping, self._reading.handle,
                                       self.feedback[0].measured)
 
@@ -208,6 +222,8 @@ class MasterCore:
             return Forces()
         age = self.feedback_age(now)
         fb = self.feedback[0] if age is not None and age <= self.config.feedback_timeout_s else None
+        if fb is not None and fb.session_id not in (self.session_id, ""):
+            fb = None  # the follower is still bound to another master: its force is not ours to feel
         return self.haptics.render(None if fb is None else fb.seq, None if fb is None else fb.force,
                                    None if fb is None else fb.coupling, port_velocity, dt,
                                    self.mapping.scale.as_tuple(), self.mapping.clutched, rtt_s)

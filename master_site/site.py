@@ -10,12 +10,14 @@ from __future__ import annotations
 from collections import deque
 
 import msgspec
+import zenoh
 from dataclasses import dataclass
 
 from master_site.core import MasterCore, MasterCoreConfig, MasterInbox
 from master_site.device import MasterDevice
 from master_site.device_io import read_master
 from master_site.haptics import trace_row
+from telecath.core import keys
 from telecath.core.joints import Joints
 from telecath.core.loop import LoopTimer, Periodic, StopFlag, run_fixed_rate
 from telecath.core.messages import Feedback
@@ -63,6 +65,9 @@ class MasterSite:
         self.event_pub = link.publisher("event")
         link.subscribe("follower", "feedback", self._on_feedback, stats_filter=self._is_ours)
         link.subscribe("follower", "heartbeat", runtime.on_peer_heartbeat)
+        self._follower_presence: Mailbox[bool] = Mailbox(MAILBOX_SIZE)
+        self._liveliness_sub = runtime.zenoh.liveliness().declare_subscriber(
+            keys.liveliness_pattern(runtime.session_name, "follower"), self._on_follower_liveliness, history=True)
         runtime.declare_alive(self.session_id)
         runtime.loop_status = lambda: LoopStatus(**self.timer.summary())
 
@@ -73,6 +78,9 @@ class MasterSite:
         self._feedback.put((fb, t_recv))
         if self.config.record_step_times:
             self.feedback_seen_at.append((fb.command_seq, t_recv))
+
+    def _on_follower_liveliness(self, sample: zenoh.Sample) -> None:
+        self._follower_presence.put(sample.kind == zenoh.SampleKind.PUT)
 
     # ------------------------------------------------------------------ loop
     def run(self, stop: StopFlag, duration_s: float | None = None) -> None:
@@ -85,7 +93,8 @@ class MasterSite:
         device = self.device
         device.update(now)
         reading = read_master(device)
-        out = self.core.step(now, MasterInbox(self._feedback.drain(), self.rt.heartbeat.rtt.smoothed_s), reading)
+        out = self.core.step(now, MasterInbox(self._feedback.drain(), self.rt.heartbeat.rtt.smoothed_s,
+                                              self._follower_presence.drain()), reading)
         self.command_pub.put(out.command)
         device.servo_jf(out.force)
         for event in out.events:
@@ -131,5 +140,9 @@ class MasterSite:
                              feedback_seen_at=list(self.feedback_seen_at) if record else None)
 
     def close(self) -> None:
+        try:
+            self._liveliness_sub.undeclare()
+        except Exception:
+            pass
         self.device.close()
 

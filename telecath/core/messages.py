@@ -55,6 +55,7 @@ class MasterCommand(msgspec.Struct, kw_only=True):
     engage_epoch: int = 0  # incremented at every (re-)engage; leaving HOLD needs a new epoch
     version: int = PROTOCOL_VERSION
     coupling: CouplingPacket | None = None  # the master port's coupling values (docs/coupling.md)
+    follower_id: str = ""  # the follower process this engage was indexed against (its Feedback.follower_id)
 
 
 class FeederState(msgspec.Struct, kw_only=True):
@@ -102,6 +103,7 @@ class Feedback(msgspec.Struct, kw_only=True):
     engage_epoch: int = 0  # the follower's engage epoch (a HOLD on an old epoch is already handled)
     version: int = PROTOCOL_VERSION
     coupling: CouplingPacket | None = None  # the follower port's coupling values (docs/coupling.md)
+    follower_id: str = ""  # random per follower process: a restarted follower has a new one
 
 
 class Heartbeat(msgspec.Struct, kw_only=True):

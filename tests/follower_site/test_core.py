@@ -15,16 +15,18 @@ from telecath.core.messages import PROTOCOL_VERSION, MasterCommand, Mode
 HERE = Joints()
 
 
-def cmd(seq, t, setpoint=HERE, session="s1", engaged=True, epoch=1, velocity=Joints(), version=PROTOCOL_VERSION):
+def cmd(seq, t, setpoint=HERE, session="s1", engaged=True, epoch=1, velocity=Joints(), version=PROTOCOL_VERSION,
+        follower_id=""):
     return MasterCommand(session_id=session, seq=seq, t_send=t, setpoint=setpoint, velocity=velocity,
-                         engaged=engaged, engage_epoch=epoch, version=version)
+                         engaged=engaged, engage_epoch=epoch, version=version, follower_id=follower_id)
 
 
 class Driver:
     """A core and the device position it sees; ``at(t, *commands)`` runs one tick at t."""
 
-    def __init__(self, mechanism=False, **safety):
-        self.core = FollowerCore(FollowerCoreConfig(safety=SafetyConfig(**safety)), mechanism=mechanism)
+    def __init__(self, mechanism=False, instance_id="", **safety):
+        self.core = FollowerCore(FollowerCoreConfig(safety=SafetyConfig(**safety)), mechanism=mechanism,
+                                 instance_id=instance_id)
         self.measured = HERE
         self.faults: tuple[str, ...] = ()
         self.events = []
@@ -261,3 +263,43 @@ def test_no_command_sequence_ever_yields_an_unsafe_setpoint(commands):
             assert seq > last_seq
             assert session == d.core.bound_session
             last_seq = seq
+
+
+# ----------------------------------------------------------------------------- lifecycle (issue 13)
+def test_a_restarted_follower_acts_only_on_an_engage_made_against_itself():
+    """The master kept sending engaged commands indexed against the previous follower process."""
+    d = Driver(instance_id="f-new")
+    out = d.at(0.0, cmd(500, 0.0, epoch=3, follower_id="f-old"))
+    assert d.mode == Mode.IDLE and out.device.servo is None and d.core.gate.drops == {"other_follower": 1}
+    assert out.feedback.follower_id == "f-new"
+    d.at(0.01, cmd(501, 0.01, epoch=4, follower_id="f-new"))
+    assert d.mode == Mode.ENGAGED and d.core.engage_epoch == 4
+
+
+def test_a_new_master_binds_at_once_when_the_old_ones_token_is_gone():
+    d = Driver()
+    d.at(0.0, cmd(1, 0.0), presence=[("s1", True)])
+    d.at(0.01, presence=[("s1", False)])
+    assert d.mode == Mode.HOLD
+    d.at(0.02, cmd(1, 0.02, session="s2"))  # well within s1's alive grace: its token is gone, it is gone
+    assert d.mode == Mode.ENGAGED and d.core.bound_session == "s2"
+
+
+def test_a_squatted_token_does_not_keep_a_silent_master_bound():
+    d = Driver(watchdog_s=0.1)
+    d.at(0.0, cmd(1, 0.0), presence=[("s1", True)])
+    d.at(0.2)
+    assert d.mode == Mode.HOLD and d.core.hold_reason == "watchdog"
+    d.at(0.5, cmd(1, 0.5, session="s2"))
+    assert d.core.gate.drops["wrong_session"] == 1  # s1 may just be slow: within the grace
+    d.at(1.2, cmd(2, 1.2, session="s2"))  # s1's token is still there, but it has been silent for 1.2 s
+    assert d.mode == Mode.ENGAGED and d.core.bound_session == "s2"
+
+
+def test_a_new_master_never_takes_over_a_following_follower():
+    d = Driver()
+    d.at(0.0, cmd(1, 0.0), presence=[("s1", True)])
+    d.at(0.01, cmd(1, 0.01, session="s2"), presence=[("s1", False)])  # same tick: token goes, s2 knocks
+    assert d.core.bound_session == "s1" and d.core.gate.drops["wrong_session"] == 1 and d.mode == Mode.HOLD
+    d.at(0.02, cmd(2, 0.02, session="s2"))
+    assert d.core.bound_session == "s2" and d.mode == Mode.ENGAGED

@@ -168,11 +168,14 @@ class FollowerCoreMachine(RuleBasedStateMachine):
         assert len(candidates) == 1, f"servo {servo} matches {list(candidates)} of {[_key(c) for c in commands]}"
         (cmd,) = candidates.values()
 
-        # From the bound session; another only once the bound master is gone (token not present, 1 s quiet).
+        # From the bound session; another only once the bound master is gone: its token went, or it has
+        # been quiet for the alive grace (a token that is still there keeps a silent master bound no longer).
         if bound_before is not None and cmd.session_id != bound_before:
-            assert self.tokens.get(bound_before) is not True, f"{cmd.session_id} took over from live {bound_before}"
-            assert last_valid_before is None or self.now - last_valid_before >= CONFIG.alive_grace_s, \
-                f"{cmd.session_id} took over {self.now - last_valid_before:.3f} s after {bound_before}'s last command"
+            token_went = self.tokens.get(bound_before) is False
+            quiet = last_valid_before is None or self.now - last_valid_before >= CONFIG.alive_grace_s
+            assert token_went or quiet, \
+                f"{cmd.session_id} took over {self.now - last_valid_before:.3f} s after live {bound_before}'s last command"
+            assert mode_before in (Mode.IDLE, Mode.HOLD), f"{cmd.session_id} took over a follower in {mode_before}"
         # Newer than everything servoed from that session, and of no older engage epoch.
         if cmd.session_id in self.applied:
             seq_max, epoch_max = self.applied[cmd.session_id]

@@ -25,14 +25,14 @@ class Driver:
         self.fb_seq = 0
         self.events = []
 
-    def feedback(self, measured=Joints(), mode=Mode.ENGAGED, epoch=None, session=SID):
+    def feedback(self, measured=Joints(), mode=Mode.ENGAGED, epoch=None, session=SID, follower_id="f1"):
         self.fb_seq += 1
         epoch = self.core.engage_epoch if epoch is None else epoch
         return Feedback(session_id=session, seq=self.fb_seq, t_send=0.0, force=Forces(1.0, 0.0, 0.0),
-                        measured=measured, mode=mode, engage_epoch=epoch)
+                        measured=measured, mode=mode, engage_epoch=epoch, follower_id=follower_id)
 
-    def at(self, t, *feedback, rtt=None):
-        out = self.core.step(t, MasterInbox([(fb, t) for fb in feedback], rtt),
+    def at(self, t, *feedback, rtt=None, presence=()):
+        out = self.core.step(t, MasterInbox([(fb, t) for fb in feedback], rtt, presence),
                              MasterReading(self.handle, pedal=self.pedal))
         self.events += out.events
         return out
@@ -88,10 +88,15 @@ def test_stale_feedback_does_not_index_an_engage():
     assert d.mode == MasterMode.IDLE
 
 
-def test_foreign_feedback_is_ignored():
+def test_feedback_bound_to_another_master_indexes_an_engage_but_never_confirms_it():
+    """A new master after a crash: the follower HOLDs, still bound to the dead master's id."""
     d = Driver()
-    d.at(0.0, d.feedback(session="someone-else"))
-    assert d.mode == MasterMode.IDLE and d.core.feedback is None
+    out = d.at(0.0, d.feedback(Joints(3.0, 0, 0), Mode.HOLD, epoch=1, session="dead-master"))
+    assert d.mode == MasterMode.ENGAGING and out.command.engaged and out.command.setpoint == Joints(3.0, 0, 0)
+    out = d.at(0.001, d.feedback(Joints(3.0, 0, 0), Mode.HOLD, epoch=1, session="dead-master"))
+    assert d.mode == MasterMode.ENGAGING and out.force == Forces()  # its HOLD and force are not ours
+    d.at(0.002, d.feedback(Joints(3.0, 0, 0), Mode.ENGAGED, epoch=1))
+    assert d.mode == MasterMode.ENGAGED
 
 
 def test_pedal_up_indexes_translation_and_rotation_while_the_knob_follows():
@@ -175,9 +180,9 @@ def test_an_unconfirmed_engage_times_out_after_a_second_plus_the_round_trip():
 def test_silence_loses_the_follower_and_its_return_needs_a_new_engage():
     d = Driver()
     d.engaged()
-    out = d.at(0.4)
+    out = d.at(0.21)
     assert d.mode == MasterMode.ENGAGED and out.force == Forces()  # too old to render, not yet lost
-    out = d.at(0.6)
+    out = d.at(0.3)
     assert d.mode == MasterMode.FOLLOWER_LOST and not out.command.engaged
     d.at(0.7, d.feedback())
     assert d.mode == MasterMode.FOLLOWER_HOLD and d.events[-1].reason == "follower_back"
@@ -188,3 +193,37 @@ def test_silence_loses_the_follower_and_its_return_needs_a_new_engage():
 def test_sequence_numbers_increase_by_one():
     d = Driver()
     assert [d.at(k * 0.001).command.seq for k in range(5)] == [1, 2, 3, 4, 5]
+
+
+# ----------------------------------------------------------------------------- lifecycle (issue 13)
+def test_commands_name_the_follower_instance_they_were_indexed_against():
+    d = Driver()
+    out = d.engaged()
+    assert out.command.follower_id == "f1"
+
+
+def test_a_restarted_follower_is_noticed_and_needs_a_new_engage():
+    d = Driver()
+    d.engaged()
+    d.fb_seq = 0  # the new process counts from 1 again
+    out = d.at(0.01, d.feedback(mode=Mode.IDLE, epoch=0, session="", follower_id="f2"))
+    assert d.mode == MasterMode.FOLLOWER_HOLD and d.events[-1].reason == "follower_restarted"
+    assert not out.command.engaged
+    out = d.at(0.52, d.feedback(mode=Mode.IDLE, epoch=0, session="", follower_id="f2"))
+    assert d.mode == MasterMode.ENGAGING and out.command.follower_id == "f2" and out.command.engage_epoch == 2
+
+
+def test_the_follower_token_going_loses_the_follower_at_once():
+    d = Driver()
+    d.engaged()
+    out = d.at(0.002, d.feedback(), presence=[False])
+    assert d.mode == MasterMode.FOLLOWER_LOST and d.events[-1].reason == "follower_gone" and not out.command.engaged
+
+
+def test_feedback_older_than_a_quarter_second_loses_the_follower():
+    d = Driver()
+    d.engaged()
+    d.at(0.25)
+    assert d.mode == MasterMode.ENGAGED
+    d.at(0.26)
+    assert d.mode == MasterMode.FOLLOWER_LOST
