@@ -443,9 +443,12 @@ def step(s: SequencerState, r: McuReading, target: Joints, cfg: SequencerConfig)
     dt = max(0.0, r.t - s.t)
     if dt > cfg.extrapolation_s:  # a late tick: the board has coasted the references meanwhile
         a = cfg.max_accel
+        away = dt - cfg.extrapolation_s
+        # A stalled host saw nothing meanwhile: the gap counts against no phase's timeout or dwell.
         s = _replace(s, T=coast(s.T, dt, cfg.extrapolation_s, a.T_mm), R=coast(s.R, dt, cfg.extrapolation_s, a.R_deg),
                      B=coast(s.B, dt, cfg.extrapolation_s, a.B_deg),
-                     cart=coast(s.cart, dt, cfg.extrapolation_s, cfg.cart_accel))
+                     cart=coast(s.cart, dt, cfg.extrapolation_s, cfg.cart_accel), since=s.since + away,
+                     still_since=None if s.still_since is None else s.still_since + away)
         dt = cfg.extrapolation_s
     target = cfg.limits.clamp(target)
     s = _update_anchors(s, r)

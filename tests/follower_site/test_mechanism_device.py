@@ -200,3 +200,20 @@ def test_feeder_status_travels_in_the_follower_state():
     assert decoded.feeder == feeder
     # an old reader without the field still decodes the message
     assert msgspec.msgpack.decode(encode(state))["feeder"]["strokes"] == 1
+
+
+@pytest.mark.parametrize("phase", [seq.Phase.CART_CLOSING, seq.Phase.FORWARD_OPENING, seq.Phase.DRIVE,
+                                   seq.Phase.CART_RETURN])
+@pytest.mark.parametrize("stall_s", [0.3, 0.6, 1.5])
+def test_a_host_stall_in_any_phase_is_no_mechanism_fault(phase, stall_s):
+    """A busy host (CI under load) skips ticks: the board runs on alone, its grippers keep moving, and
+    when the host is back nothing has timed out or slipped out of sync (it once HOLD-ed the demo)."""
+    dev = device(stroke_mm=10.0)
+    clock = Clock(dev)
+    clock.run(10.0, Joints(30.0, 20.0, 0), until=in_phase(phase))
+    assert dev.state.phase == phase
+    clock.t += stall_s  # no host tick for stall_s
+    clock.run(6.0, Joints(30.0, 20.0, 0))
+    assert dev.faults() == [] and dev.state.phase != seq.Phase.HOLD
+    assert dev.measured_js().T_mm == pytest.approx(30.0, abs=0.05)
+    assert clock.min_holding >= 1  # the shaft was held throughout
