@@ -36,6 +36,8 @@ import math
 from dataclasses import dataclass, fields, replace
 from typing import ClassVar, NamedTuple, Protocol, runtime_checkable
 
+from telecath.core.messages import CouplingPacket
+
 POSITION_SI: tuple[float, float, float] = (1e-3, math.pi / 180.0, math.pi / 180.0)  # mm, deg, deg -> m, rad, rad
 FORCE_SI: tuple[float, float, float] = (1.0, 1e-3, 1e-3)  # N, mN·m, mN·m -> N, N·m, N·m
 
@@ -602,8 +604,6 @@ class FollowerCoupling(_Ports):
 # ---------------------------------------------------------------------------- wire form
 def packet_to_wire(kind: CouplingKind, packets):
     """Three :class:`PortPacket` -> ``telecath.core.messages.CouplingPacket``."""
-    from telecath.core.messages import CouplingPacket
-
     return CouplingPacket(kind=kind.value, wave=tuple(p.wave for p in packets), e_in=tuple(p.e_in for p in packets),
                           e_out=tuple(p.e_out for p in packets), wave_energy=tuple(p.wave_energy for p in packets))
 

@@ -36,10 +36,17 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from follower_site.catheter_sim import DEFAULT_SHAFT_PLAY_R_DEG, DEFAULT_SHAFT_PLAY_T_MM, add_shaft_play_arguments
+from follower_site.mechanism_device import follower_limits
+from sim.mocap import MocapConfig, MotionCapture
+from sim.scenario import POINT_WINDOW_S, ScenarioMotion, load_scenario
+from telecath.core import keys
 from telecath.core.errors import UserError
+from telecath.core.joints import JointLimits
+from telecath.core.messages import decoder_for
 from telecath.core.status import FollowerSummary, load_summary
-from telecath.core.units import parse_duration
-from telecath.experiments import metrics
+from telecath.core.units import parse_duration, parse_positive_float
+from telecath.experiments import metrics, report
+from telecath.experiments.supervisor import SitePair
 from transport.flags import (
     IMPAIRMENT_FLAGS,
     add_impairment_arguments,
@@ -50,6 +57,8 @@ from transport.flags import (
     session_from_args,
     stderr_progress,
 )
+from transport.impairment import profile_from_flags
+from transport.ports import free_tcp_port
 
 if TYPE_CHECKING:
     from telecath.experiments.paths_lockstep import LockstepJob
@@ -109,7 +118,6 @@ def parse_sweep(specs: list[str]) -> list[tuple[str, list[str]]]:
     A unit written on the last value only applies to the values written without one. Every
     value is checked as the impairment flag would check it.
     """
-    from transport.impairment import profile_from_flags
 
     axes: list[tuple[str, list[str]]] = []
     for spec in specs:
@@ -178,8 +186,6 @@ class _CommandLog:
     """The master's commands as this process receives them (unimpaired): callback-safe append."""
 
     def __init__(self):
-        from telecath.core.messages import decoder_for
-
         self._decoder = decoder_for("command")
         self.rows: list[tuple] = []
         self.first: tuple[int, float] | None = None  # (seq, t_send) of the first command seen
@@ -198,8 +204,6 @@ class _CommandLog:
 
 class _TipLog:
     def __init__(self, mocap):
-        from telecath.core.messages import decoder_for
-
         self._decoder = decoder_for("tip")
         self.mocap = mocap
         self.first_measured = None
@@ -217,13 +221,9 @@ class _TipLog:
 
 def follower_speed_limits(device: str):
     """The follower's speed limits as its safety gate will enforce them (read at run time)."""
-    from telecath.core.joints import JointLimits
-
     limits = JointLimits()
     if device == "mechanism":
         try:
-            from follower_site.mechanism_device import follower_limits
-
             limits = follower_limits(argparse.Namespace(follower_device="mechanism", stroke_mm=None,
                                                         cart_mm_per_rev=None), limits)
         except Exception as exc:  # the mechanism's config could not be built: fall back, say so
@@ -233,12 +233,8 @@ def follower_speed_limits(device: str):
 
 def run_scenario(args: argparse.Namespace, scenario, run_dir: Path, limits, on_progress=None) -> RunData:
     """Start the sites, play ``scenario`` and collect the data (see the module docstring)."""
-    from sim.mocap import MocapConfig, MotionCapture
-    from sim.scenario import ScenarioMotion
-    from telecath.core import keys
-    from telecath.experiments.supervisor import SitePair
+    # zenoh stays out of the lockstep worker processes, which import this module
     from telecath.observe.recording import SessionRecorder
-    from transport.ports import free_tcp_port
     from transport.session import TransportConfig, open_session
 
     session = session_from_args(args)
@@ -371,8 +367,7 @@ def _joints_at(motion, times: np.ndarray) -> np.ndarray:
 
 def analyze_run(run: RunData, kinematics=None) -> dict:
     """Errors of one run. Frames are classified by the script time of the command the follower was executing."""
-    from sim.catheter.kinematics import CatheterKinematics
-    from sim.scenario import POINT_WINDOW_S
+    from sim.catheter.kinematics import CatheterKinematics  # start-up: scipy, only to analyze a run
 
     kin = kinematics or CatheterKinematics()
     motion, frames, cmds = run.motion, run.frames, run.commands
@@ -436,8 +431,6 @@ def analyze_run(run: RunData, kinematics=None) -> dict:
 
 # ----------------------------------------------------------------------------- command
 def _load_scenarios(names: list[str], repeat: int | None):
-    from sim.scenario import load_scenario
-
     scenarios = [load_scenario(n) for n in names]
     if repeat is not None:
         if repeat < 1:
@@ -449,8 +442,6 @@ def _load_scenarios(names: list[str], repeat: int | None):
 
 
 def run(args: argparse.Namespace) -> int:
-    from telecath.experiments import report
-
     shaft_play = _check_flags(args)
     axes = parse_sweep(args.sweep)
     names = args.scenario or ([DEFAULT_SWEEP_SCENARIO] if axes else list(DEFAULT_SCENARIOS))
@@ -481,8 +472,6 @@ def run(args: argparse.Namespace) -> int:
 
 def _check_flags(args: argparse.Namespace) -> dict[str, float]:
     """Validate the flags before anything starts; returns the shaft play (mm, deg)."""
-    from telecath.core.units import parse_positive_float
-
     session_from_args(args)
     rate_from_args(args)
     profile_from_args(args)
@@ -505,8 +494,6 @@ def _cell_name(cell: dict[str, str]) -> str:
 
 def _run_realtime(args: argparse.Namespace, cells: list[dict[str, str]], scenarios, limits, out: Path) -> list[dict]:
     """Every cell's scenarios one after the other over the two site processes (:func:`run_scenario`)."""
-    from sim.scenario import ScenarioMotion
-
     planned = [ScenarioMotion(s, limits).duration_s + SITE_START_S for s in scenarios] * len(cells)
     results = []
     with stderr_progress() as progress:
@@ -534,7 +521,7 @@ def _run_realtime(args: argparse.Namespace, cells: list[dict[str, str]], scenari
 def lockstep_jobs(args: argparse.Namespace, cells: list[dict[str, str]], scenarios, limits,
                   shaft_play: dict[str, float]) -> list[LockstepJob]:
     """The :class:`~telecath.experiments.paths_lockstep.LockstepJob` of every (cell, scenario), cells slowest."""
-    from telecath.experiments.paths_lockstep import LockstepJob
+    from telecath.experiments.paths_lockstep import LockstepJob  # it imports this module
 
     rate = rate_from_args(args)
     watchdog = parse_duration(args.watchdog, "--watchdog")
@@ -545,7 +532,7 @@ def lockstep_jobs(args: argparse.Namespace, cells: list[dict[str, str]], scenari
 
 def _run_lockstep(jobs: list[LockstepJob], cells: list[dict[str, str]], scenarios, workers: int) -> list[dict]:
     """Every job in lockstep over ``workers`` processes, the progress in simulated seconds."""
-    from telecath.experiments.paths_lockstep import run_jobs
+    from telecath.experiments.paths_lockstep import run_jobs  # it imports this module
 
     durations = [job.duration_s for job in jobs]
     done = [0.0] * len(jobs)
