@@ -105,7 +105,7 @@ def _bare_pad() -> bytes:
     from telecath.core.messages import MasterCommand, encode
 
     size = len(encode(MasterCommand(session_id=secrets.token_hex(8), seq=10**6, t_send=time.monotonic(),
-                                    setpoint=Joints(), velocity=Joints(), engaged=True, engage_epoch=1)))
+                                    setpoint=Joints.ZERO, velocity=Joints.ZERO, engaged=True, engage_epoch=1)))
     return b"\0" * max(0, size - 8)
 
 
@@ -173,8 +173,8 @@ def _echo_stack(session, name: str):
     link = SiteLink(session, name, "follower", ImpairmentProfile())
     safety = CommandGate(SafetyConfig())
     mode = [Mode.IDLE]
-    measured = Joints()
-    no_force = Forces()
+    measured = Joints.ZERO
+    no_force = Forces.ZERO
     mailbox: deque = deque()
     mailbox_lock = threading.Lock()
     feedback_pub = link.publisher("feedback")
@@ -294,7 +294,7 @@ def _ping_stack(session, name: str):
 
     link = SiteLink(session, name, "master", ImpairmentProfile())
     session_id = secrets.token_hex(8)
-    zero = Joints()
+    zero = Joints.ZERO
     clock = time.monotonic
     recv_t: dict[int, float] = {}
     dups = [0]
@@ -627,7 +627,7 @@ def measure_inprocess_costs(n: int = 20000) -> dict:
     from transport.stats import StreamStats
 
     clock = time.monotonic
-    zero, no_force = Joints(), Forces()
+    zero, no_force = Joints.ZERO, Forces.ZERO
     sid = secrets.token_hex(8)
     cmd_dec, fb_dec = decoder_for("command"), decoder_for("feedback")
 

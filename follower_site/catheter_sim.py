@@ -62,7 +62,7 @@ class CatheterSim:
         self.position_cm = np.zeros(3)
         self.direction = np.array([1.0, 0.0, 0.0])
         self.tip_angle_deg = 0.0
-        self.joints = Joints()
+        self.joints = Joints.ZERO
         self.steps = 0
         self.step_s_max = 0.0
 

@@ -50,7 +50,7 @@ class FollowerReading(msgspec.Struct, frozen=True):
     """What the device reports this tick (interface units)."""
 
     measured: Joints
-    force: Forces = Forces()
+    force: Forces = Forces.ZERO
     setpoint: Joints | None = None  # what the device servos to now (None: the measured position)
     mechanism_faults: tuple[str, ...] = ()  # latched since the last resume (a device with a feeder)
 
@@ -79,6 +79,7 @@ class FollowerOutput:
     feedback: Feedback
     device: DeviceCommand
     events: list[Transition] = field(default_factory=list)
+    accepted: list[tuple[MasterCommand, float]] = field(default_factory=list)  # passed the gate (link statistics)
 
 
 class FollowerCore:
@@ -106,11 +107,11 @@ class FollowerCore:
         self.hold_events: deque[HoldEvent] = deque(maxlen=config.hold_events_kept)
         self.holds = 0
         self.faults: list[str] = []
-        self.max_move_in_hold = Joints()
+        self.max_move_in_hold = Joints.ZERO
         self._alive: dict[str, bool] = {}  # master session id -> token present (insertion = age order)
         self._mech_faults_seen = 0
         self._hold_position: Joints | None = None
-        self._measured = Joints()
+        self._measured = Joints.ZERO
         self._err_sq = [0.0, 0.0, 0.0]
         self._err_n = 0
         self._feedback_seq = 0
@@ -137,6 +138,11 @@ class FollowerCore:
         last = self.gate.last_valid_at
         return last is not None and now - last < self.config.alive_grace_s
 
+    def heartbeat_counts(self, session_id: str) -> bool:
+        """A master heartbeat feeds the round-trip estimate only from the bound master (any, unbound)."""
+        bound = self.gate.bound_session
+        return bound is None or session_id == bound
+
     # ------------------------------------------------------------------ the tick
     def step(self, now: float, inbox: FollowerInbox, reading: FollowerReading) -> FollowerOutput:
         self._device = _Pending()
@@ -144,7 +150,8 @@ class FollowerCore:
         self._note_presence(inbox.presence)
         if not reading.measured.is_finite():
             self.machine.go(now, Mode.FAULT, "sensor:not_finite")
-        setpoint, coupling_in = self._take_commands(now, inbox.commands, reading.measured)
+        accepted: list[tuple[MasterCommand, float]] = []
+        setpoint, coupling_in = self._take_commands(now, inbox.commands, reading.measured, accepted)
         self._check_master(now)
         if self.haptics is not None:
             setpoint = self.haptics.step(now, self.mode, self.gate.bound_session, self.gate.engage_epoch, setpoint,
@@ -154,15 +161,19 @@ class FollowerCore:
         if self.mode == Mode.ENGAGED and setpoint is not None:
             self._device.servo = setpoint
         self._account(reading)
-        return FollowerOutput(self._feedback(now, reading), self._device.command(), self.machine.take_events())
+        return FollowerOutput(self._feedback(now, reading), self._device.command(), self.machine.take_events(),
+                              accepted)
 
-    def _take_commands(self, now: float, commands, measured: Joints) -> tuple[Joints | None, CouplingPacket | None]:
+    def _take_commands(self, now: float, commands, measured: Joints,
+                       accepted: list) -> tuple[Joints | None, CouplingPacket | None]:
         setpoint = coupling_in = None
         for cmd, t_recv in commands:
             if self.mode == Mode.FAULT:
                 self.gate.drop("fault")
                 continue
             verdict = self.gate.check(cmd, t_recv, measured, self.mode, lambda sid: self.master_alive(sid, now))
+            if isinstance(verdict, Verdict):
+                accepted.append((cmd, t_recv))
             if verdict is Verdict.RELEASE:
                 if self.mode == Mode.ENGAGED:
                     self.machine.go(now, Mode.CLUTCH, "pedal_released")
@@ -211,7 +222,7 @@ class FollowerCore:
         self._device.hold = True
         self.hold_since, self.hold_reason = now, reason
         self._hold_position = self._measured
-        self.max_move_in_hold = Joints()
+        self.max_move_in_hold = Joints.ZERO
         self.holds += 1
         self.hold_events.append(HoldEvent(now, reason, NamedJoints.of(self._measured)))
 

@@ -37,14 +37,14 @@ class ContactFollowerDevice(LagFollowerDevice):
     def __init__(self, environment: ContactEnvironment, **kwargs):
         super().__init__(**kwargs)
         self.environment = environment
-        self._force = Forces()
+        self._force = Forces.ZERO
         self._prev: tuple[float, Joints] | None = None
 
     def update(self, now: float) -> None:
         super().update(now)
         q = self.measured_js()
         if self._prev is None or now <= self._prev[0]:
-            qd = Joints()
+            qd = Joints.ZERO
         else:
             dt = now - self._prev[0]
             qd = Joints.of((a - b) / dt for a, b in zip(q.as_tuple(), self._prev[1].as_tuple()))

@@ -129,7 +129,7 @@ class MechanismFollowerDevice:
         self._target = self.measured_js()
 
     def measured_jf(self) -> Forces:
-        return Forces()
+        return Forces.ZERO
 
     def step_fraction(self, dt: float) -> float:
         """The fraction of its setpoint error the handler closes in one tick of dt seconds.

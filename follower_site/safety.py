@@ -10,6 +10,7 @@ and counted by reason. The modes these verdicts move between live in
 from __future__ import annotations
 
 import enum
+import math
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -19,10 +20,11 @@ from telecath.core.messages import PROTOCOL_VERSION, MasterCommand, Mode
 
 DROP_REASONS = (
     "version",          # another protocol version
-    "not_finite",       # NaN or inf in setpoint or velocity
+    "not_finite",       # NaN or inf in setpoint, velocity, t_send or the coupling packet
     "wrong_session",    # not the bound master session (while that master is alive)
     "stale_seq",        # sequence number not newer than the last accepted (replay, duplicate, reordered)
     "stale",            # older than max_age relative to the freshest command seen
+    "future",           # fresher than max_age beyond the freshest ever seen: a send time from the future
     "out_of_range",     # setpoint outside the joint limits
     "over_speed",       # velocity field or implied setpoint rate above the speed limit
     "jump",             # engaging would jump more than max_engage_jump from the current position
@@ -73,6 +75,10 @@ class _WindowMin:
             self._mins.popleft()
         return min(v for _, v in self._mins)
 
+    def current(self) -> float | None:
+        """The minimum so far (None before the first value)."""
+        return min(v for _, v in self._mins) if self._mins else None
+
 
 RETIRED_KEPT = 64  # replaced master sessions remembered (a replay of an older one is a new session)
 
@@ -105,50 +111,71 @@ class CommandGate:
     def check(self, cmd: MasterCommand, t_recv: float, measured: Joints, mode: Mode,
               master_alive: Callable[[str], bool]) -> Verdict | str:
         """A :class:`Verdict` for an accepted command (the gate's memory moves on), else the drop reason."""
-        cfg = self.config
         if cmd.version != PROTOCOL_VERSION:
             return self.drop("version")
-        if not (cmd.setpoint.is_finite() and cmd.velocity.is_finite()) or cmd.t_send != cmd.t_send:
+        if not (cmd.setpoint.is_finite() and cmd.velocity.is_finite() and math.isfinite(cmd.t_send)
+                and (cmd.coupling is None or cmd.coupling.is_finite())):
             return self.drop("not_finite")
         new_session = cmd.session_id != self.bound_session
-        if new_session:
-            if self.bound_session is not None and (mode in (Mode.ENGAGED, Mode.CLUTCH)
-                                                   or master_alive(self.bound_session)):
-                return self.drop("wrong_session")
-            if cmd.session_id in self._retired:
-                return self.drop("retired_session")
-            if not cmd.engaged:
-                return self.drop("not_engaged")
-        elif cmd.seq <= self.last_seq:
-            return self.drop("stale_seq")
-        elif cmd.engage_epoch < self.engage_epoch:
-            return self.drop("old_epoch")
-        if not new_session:
-            transit_min = self._transit_min.add(t_recv, t_recv - cmd.t_send)
-            if (t_recv - cmd.t_send) - transit_min > cfg.max_age_s:
-                return self.drop("stale")
+        rebase = new_session or (cmd.engaged and cmd.engage_epoch > self.engage_epoch)
+        reason = (self._binding(cmd, mode, master_alive) if new_session
+                  else self._sequence(cmd, t_recv, rebase))
+        if reason is None:
+            reason = self._motion(cmd, measured, mode, new_session)
+        if isinstance(reason, str):
+            return self.drop(reason)
+        return self._accept(cmd, t_recv, rebase, reason)
+
+    def _binding(self, cmd: MasterCommand, mode: Mode, master_alive: Callable[[str], bool]) -> str | None:
+        """Why a command of a session other than the bound one may not bind it (None: it may)."""
+        if self.bound_session is not None and (mode in (Mode.ENGAGED, Mode.CLUTCH) or master_alive(self.bound_session)):
+            return "wrong_session"
+        if cmd.session_id in self._retired:
+            return "retired_session"
+        return None if cmd.engaged else "not_engaged"
+
+    def _sequence(self, cmd: MasterCommand, t_recv: float, rebase: bool) -> str | None:
+        """Order and freshness within the bound session; a new engage epoch re-bases both, so a
+        sequence number or send time far ahead cannot lock the master out for good."""
+        if rebase:
+            return None
+        if cmd.seq <= self.last_seq:
+            return "stale_seq"
+        if cmd.engage_epoch < self.engage_epoch:
+            return "old_epoch"
+        transit, reference = t_recv - cmd.t_send, self._transit_min.current()
+        if reference is not None and transit < reference - self.config.max_age_s:
+            return "future"  # a send time can only make a command older, never fresher: not a reference
+        if transit - self._transit_min.add(t_recv, transit) > self.config.max_age_s:
+            return "stale"
+        return None
+
+    def _motion(self, cmd: MasterCommand, measured: Joints, mode: Mode, new_session: bool) -> bool | str:
+        """Range, speed, engage rules: whether the command engages, or why it is dropped."""
+        cfg = self.config
         if cfg.limits.position_violation(cmd.setpoint) is not None:
-            return self.drop("out_of_range")
+            return "out_of_range"
         if cfg.limits.speed_violation(cmd.velocity) is not None:
-            return self.drop("over_speed")
+            return "over_speed"
         engaging = cmd.engaged and (new_session or cmd.engage_epoch != self.engage_epoch
                                     or mode in (Mode.IDLE, Mode.CLUTCH))
         if mode == Mode.HOLD and cmd.engaged and not new_session and cmd.engage_epoch <= self.engage_epoch:
-            return self.drop("needs_reengage")
+            return "needs_reengage"
         if engaging:
             if cmd.follower_id != self.follower_id:
-                return self.drop("other_follower")
+                return "other_follower"
             if _exceeds(cmd.setpoint - measured, cfg.max_engage_jump):
-                return self.drop("jump")
+                return "jump"
         elif cmd.engaged and self._implied_over_speed(cmd):
-            return self.drop("over_speed")
-        return self._accept(cmd, t_recv, new_session, engaging)
+            return "over_speed"
+        return engaging
 
-    def _accept(self, cmd: MasterCommand, t_recv: float, new_session: bool, engaging: bool) -> Verdict:
-        if new_session:
+    def _accept(self, cmd: MasterCommand, t_recv: float, rebase: bool, engaging: bool) -> Verdict:
+        if cmd.session_id != self.bound_session:
             if self.bound_session is not None:
                 self._retired.append(self.bound_session)
             self.bound_session = cmd.session_id
+        if rebase:
             self._transit_min = _WindowMin()
             self._transit_min.add(t_recv, t_recv - cmd.t_send)
         self.accepted += 1
@@ -163,6 +190,8 @@ class CommandGate:
         return Verdict.ENGAGE if engaging else Verdict.APPLY
 
     def _implied_over_speed(self, cmd: MasterCommand) -> bool:
+        """The step from the last applied setpoint over the sender's interval between them (an interval
+        longer than the receiver's plus ``max_age_s`` was already dropped as ``future``)."""
         if self.last_setpoint is None or self._last_setpoint_t_send is None:
             return False
         dt = cmd.t_send - self._last_setpoint_t_send

@@ -14,7 +14,7 @@ class LagFollowerDevice:
     """
 
     def __init__(self, tau_s: float = 0.02, limits: JointLimits = JointLimits(),
-                 initial: Joints = Joints()):
+                 initial: Joints = Joints.ZERO):
         if not tau_s > 0:
             raise ValueError(f"tau_s must be > 0, got {tau_s!r}")
         self.tau_s = tau_s
@@ -40,7 +40,7 @@ class LagFollowerDevice:
         self._sp = list(self._q)
 
     def measured_jf(self) -> Forces:
-        return Forces()
+        return Forces.ZERO
 
     def update(self, now: float) -> None:
         if self._t is None:

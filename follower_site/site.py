@@ -57,8 +57,9 @@ class FollowerSite:
         self.apply_times: list[tuple[int, float]] = []
 
         link = runtime.link
-        link.subscribe("master", "command", self._on_command, stats_filter=self._is_bound_or_first)
-        link.subscribe("master", "heartbeat", runtime.on_peer_heartbeat)
+        # link statistics count the commands that pass the gate, observed after each step
+        self._command_sub = link.subscribe("master", "command", self._on_command, stats_filter=None)
+        link.subscribe("master", "heartbeat", self._on_heartbeat, stats_filter=self._heartbeat_counts)
         self.state_pub = link.publisher("state")
         self.feedback_pub = link.publisher("feedback")
         self.event_pub = link.publisher("event")
@@ -76,9 +77,12 @@ class FollowerSite:
     def _on_command(self, cmd: MasterCommand, t_recv: float) -> None:
         self._mailbox.put((cmd, t_recv))
 
-    def _is_bound_or_first(self, cmd: MasterCommand) -> bool:
-        bound = self.core.bound_session
-        return bound is None or cmd.session_id == bound
+    def _heartbeat_counts(self, heartbeat) -> bool:
+        return self.core.heartbeat_counts(heartbeat.session_id)
+
+    def _on_heartbeat(self, heartbeat, t_recv: float) -> None:
+        if self._heartbeat_counts(heartbeat):
+            self.rt.on_peer_heartbeat(heartbeat, t_recv)
 
     def _on_master_liveliness(self, sample: zenoh.Sample) -> None:
         session_id = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -107,6 +111,8 @@ class FollowerSite:
         apply_device_command(device, out.device)
         if self.config.record_apply_times and self.core.applied_seq != applied_before:
             self.apply_times.append((self.core.applied_seq, now))
+        for cmd, t_recv in out.accepted:
+            self._command_sub.stats.observe(cmd.seq, cmd.t_send, t_recv)
         self.feedback_pub.put(out.feedback)
         for event in out.events:
             self.event_pub.put(event)

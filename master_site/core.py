@@ -20,6 +20,7 @@ Modes (``MasterMode``):
 from __future__ import annotations
 
 import enum
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -73,7 +74,7 @@ class MasterReading(msgspec.Struct, frozen=True):
     """The handle this tick: position (interface units), filtered velocity (per s), pedal."""
 
     handle: Joints
-    velocity: Joints = Joints()
+    velocity: Joints = Joints.ZERO
     pedal: bool = False
 
 
@@ -112,13 +113,15 @@ class MasterCore:
         }, context=lambda: (self.engage_epoch, self.session_id))
         self.seq = 0
         self.engage_epoch = 0
-        self.setpoint = Joints()
+        self.setpoint = Joints.ZERO
         self.follower_id = ""  # the follower process the current engage was indexed against
         self.feedback: tuple[Feedback, float] | None = None  # the newest, whoever the follower is bound to
-        self._reading = MasterReading(Joints())
+        self._reading = MasterReading(Joints.ZERO)
         self._last_tick_at: float | None = None
         self._repressed = False  # the pedal went up and down again since FOLLOWER_HOLD was entered
         self._pedal_was = False
+        self.dropped: Counter[str] = Counter()  # feedback the core would not use, by reason
+        self.alarms: list[str] = []  # latched: what the operator must know (foreign_commands)
 
     @property
     def mode(self) -> MasterMode:
@@ -131,6 +134,10 @@ class MasterCore:
     @property
     def coupling(self):
         return self.haptics.coupling
+
+    def heartbeat_counts(self, session_id: str) -> bool:
+        """A follower heartbeat feeds the round-trip estimate only when it is bound to us or unbound."""
+        return session_id in (self.session_id, "")
 
     def feedback_age(self, now: float) -> float | None:
         return None if self.feedback is None else now - self.feedback[1]
@@ -145,7 +152,7 @@ class MasterCore:
             self._repressed = True
         self._pedal_was = reading.pedal
         self._transitions(now, reading, inbox.rtt_s or 0.0, any(not alive for alive in inbox.presence))
-        velocity = port_velocity = Joints()
+        velocity = port_velocity = Joints.ZERO
         if self.sending:
             self.mapping, self.setpoint, velocity, port_velocity = mapping.step(
                 self.mapping_config, self.mapping, reading.handle, reading.velocity, reading.pedal, self.period)
@@ -163,6 +170,11 @@ class MasterCore:
         Feedback bound to another master still says where the follower is (a new master indexes on
         it after a crash); only feedback bound to us confirms an engage, reports a HOLD or renders."""
         for fb, t_recv in arrived:
+            if not fb.is_finite():
+                self.dropped["feedback:not_finite"] += 1
+                continue
+            if fb.session_id == self.session_id and fb.command_seq > self.seq and "foreign_commands" not in self.alarms:
+                self.alarms.append("foreign_commands")  # the follower applied a command we never sent
             current = self.feedback
             if current is None or fb.follower_id != current[0].follower_id or fb.seq > current[0].seq:
                 self.feedback = (fb, t_recv)
@@ -219,7 +231,7 @@ class MasterCore:
     def _render(self, now: float, port_velocity: Joints, dt: float, rtt_s: float | None) -> Forces:
         """The coupling's master port: fresh feedback -> reaction on the handle (power-consistent with the scale)."""
         if not self.sending:
-            return Forces()
+            return Forces.ZERO
         age = self.feedback_age(now)
         fb = self.feedback[0] if age is not None and age <= self.config.feedback_timeout_s else None
         if fb is not None and fb.session_id not in (self.session_id, ""):

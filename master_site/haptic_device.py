@@ -97,7 +97,7 @@ class HapticMasterDevice:
     """
 
     def __init__(self, operator, axes: tuple[AxisParams, AxisParams, AxisParams] = MASTER_AXES,
-                 initial: Joints = Joints(), velocity_cutoff_hz: float = 40.0, max_substep_s: float = 2.5e-4):
+                 initial: Joints = Joints.ZERO, velocity_cutoff_hz: float = 40.0, max_substep_s: float = 2.5e-4):
         self.operator = operator
         self.axes = axes
         self._q = [v * s for v, s in zip(initial.as_tuple(), POSITION_SI)]
@@ -109,7 +109,7 @@ class HapticMasterDevice:
         self._max_substep = max_substep_s
         self._meas = self._quantized()
         self._vel = [0.0, 0.0, 0.0]
-        self.last_force = Forces()
+        self.last_force = Forces.ZERO
         self.operator_force = (0.0, 0.0, 0.0)
         self.t = 0.0
 

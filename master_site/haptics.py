@@ -59,6 +59,6 @@ def trace_row(now: float, device: MasterDevice, core: MasterCore) -> tuple:
     device, true), the setpoint, the rendered force and the coupling's port states."""
     handle = device.measured_js().T_mm
     true = device.true_js().T_mm if hasattr(device, "true_js") else handle
-    return master_trace_row(now, handle, true, core.setpoint.T_mm, getattr(device, "last_force", Forces()),
+    return master_trace_row(now, handle, true, core.setpoint.T_mm, getattr(device, "last_force", Forces.ZERO),
                             core.coupling.states, core.sending)
 

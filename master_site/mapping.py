@@ -37,8 +37,8 @@ class MappingConfig:
 
 @dataclass(frozen=True)
 class MappingState:
-    offset: Joints = Joints()
-    setpoint: Joints = Joints()
+    offset: Joints = Joints.ZERO
+    setpoint: Joints = Joints.ZERO
     scale: Joints = Joints(1.0, 1.0, 1.0)
     clutched: tuple[bool, bool, bool] = (False, False, False)
 

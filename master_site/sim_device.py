@@ -19,7 +19,7 @@ class ScriptedMasterDevice:
         self._t0: float | None = None
         self._t = 0.0
         self._q, self._qd = motion(0.0)
-        self.last_force = Forces()
+        self.last_force = Forces.ZERO
 
     def measured_js(self) -> Joints:
         return self._q

@@ -64,15 +64,23 @@ class MasterSite:
         self.command_pub = link.publisher("command")
         self.event_pub = link.publisher("event")
         link.subscribe("follower", "feedback", self._on_feedback, stats_filter=self._is_ours)
-        link.subscribe("follower", "heartbeat", runtime.on_peer_heartbeat)
+        link.subscribe("follower", "heartbeat", self._on_heartbeat, stats_filter=self._heartbeat_counts)
         self._follower_presence: Mailbox[bool] = Mailbox(MAILBOX_SIZE)
         self._liveliness_sub = runtime.zenoh.liveliness().declare_subscriber(
             keys.liveliness_pattern(runtime.session_name, "follower"), self._on_follower_liveliness, history=True)
         runtime.declare_alive(self.session_id)
         runtime.loop_status = lambda: LoopStatus(**self.timer.summary())
 
-    def _is_ours(self, message) -> bool:
-        return message.session_id in (self.session_id, "")
+    def _is_ours(self, message: Feedback) -> bool:
+        """Feedback that counts in the link statistics: bound to us (or to nobody) and usable."""
+        return message.session_id in (self.session_id, "") and message.is_finite()
+
+    def _heartbeat_counts(self, heartbeat) -> bool:
+        return self.core.heartbeat_counts(heartbeat.session_id)
+
+    def _on_heartbeat(self, heartbeat, t_recv: float) -> None:
+        if self._heartbeat_counts(heartbeat):
+            self.rt.on_peer_heartbeat(heartbeat, t_recv)
 
     def _on_feedback(self, fb: Feedback, t_recv: float) -> None:
         self._feedback.put((fb, t_recv))
@@ -130,7 +138,8 @@ class MasterSite:
             follower_measured=NamedJoints.of(fb.measured) if fb is not None else None,
             follower_mode=fb.mode.value if fb is not None else None,
             force=NamedForces.of(fb.force) if fb is not None else None,
-            feedback_age_s=round(now - latest[1], 4) if latest is not None else None, seq=core.seq)
+            feedback_age_s=round(now - latest[1], 4) if latest is not None else None, seq=core.seq,
+            dropped=dict(core.dropped), alarms=list(core.alarms))
 
     def summary(self) -> MasterSummary:
         self.rt.live = self.snapshot(self.rt.clock())

@@ -322,8 +322,8 @@ class ScenarioMotion:
         seg = self.segment_at(t)
         if seg is None:
             if t < self.scenario.lead_in_s or not self.segments:
-                return self.scenario.start, Joints()
-            return self.end, Joints()
+                return self.scenario.start, Joints.ZERO
+            return self.end, Joints.ZERO
         s, ds = _profile(t - seg.t0, seg.duration_s, seg.ramp_s)
         delta = seg.end - seg.start
         return (Joints.of(a + s * d for a, d in zip(seg.start.as_tuple(), delta.as_tuple())),

@@ -47,7 +47,7 @@ def _sweep(t: float) -> tuple[Joints, Joints]:
 
 
 def _hold(_t: float) -> tuple[Joints, Joints]:
-    return Joints(), Joints()
+    return Joints.ZERO, Joints.ZERO
 
 
 STEP_PERIOD_S = 0.2
@@ -58,7 +58,7 @@ def _steps(t: float) -> tuple[Joints, Joints]:
     """Alternating small steps every STEP_PERIOD_S (for latency measurement)."""
     k = int(t // STEP_PERIOD_S)
     on = k % 2 == 1
-    return (STEP_SIZE if on else Joints()), Joints()
+    return (STEP_SIZE if on else Joints.ZERO), Joints.ZERO
 
 
 INSERT_LENGTH_MM = 115.0  # the catheter's insertion length (paper)

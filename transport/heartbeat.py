@@ -7,10 +7,14 @@ echo_hold_s=<how long we held it>)``. When our own ``t_send`` comes back echoed,
 
 from __future__ import annotations
 
+import math
 import threading
 
 from telecath.core.messages import Heartbeat
 from transport.stats import RttWindow
+
+
+MAX_RTT_S = 60.0  # a longer round trip is no measurement (an echo of a time we never sent)
 
 
 class HeartbeatExchange:
@@ -38,6 +42,8 @@ class HeartbeatExchange:
         """Account a peer heartbeat; returns the RTT sample (s) it yields, if any."""
         if heartbeat.site == self.site:
             return None
+        if not math.isfinite(heartbeat.t_send):
+            return None
         with self._lock:
             if self._peer_t_send is None or heartbeat.t_send > self._peer_t_send:
                 self._peer_t_send = heartbeat.t_send
@@ -46,7 +52,8 @@ class HeartbeatExchange:
         if heartbeat.echo_t_send is None:
             return None
         rtt = now - heartbeat.echo_t_send - heartbeat.echo_hold_s
-        if rtt < 0:  # an echo of a timestamp we never sent (foreign or corrupt): ignore
+        # An echo of a time we never sent, a negative hold or a non-finite field: foreign or corrupt.
+        if not (0.0 <= rtt <= MAX_RTT_S and 0.0 <= heartbeat.echo_hold_s):
             return None
         self.rtt.add(rtt)
         return rtt

@@ -122,7 +122,7 @@ class TypedSubscriber:
         except (msgspec.DecodeError, msgspec.ValidationError):
             self._drops.add(f"{self.stream}:decode")
             return
-        if self._stats_filter is None or self._stats_filter(message):
+        if self._stats_filter is not None and self._stats_filter(message):
             self.stats.observe(message.seq, message.t_send, now)
         self._handler(message, now)
 
@@ -159,7 +159,9 @@ class SiteLink:
         return TypedPublisher(pub, key)
 
     def subscribe(self, peer_site: str, stream: str, handler: Callable[[object, float], None],
-                  stats_filter: Callable[[object], bool] | None = None) -> TypedSubscriber:
+                  stats_filter: Callable[[object], bool] | None = lambda _m: True) -> TypedSubscriber:
+        """stats_filter: which decoded messages count in the stream's statistics on arrival; None: none
+        do (the consumer observes those it validated: ``subscriber.stats.observe``)."""
         sub = TypedSubscriber(self, peer_site, stream, handler, stats_filter)
         self.subscribers[f"{peer_site}/{stream}"] = sub
         self._closables.append(sub)

@@ -7,6 +7,7 @@ B: bending-knob angle (deg). Forces/torques use the same order: T in N, R and B 
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 import msgspec
 
@@ -14,15 +15,17 @@ DOF_NAMES: tuple[str, str, str] = ("T_mm", "R_deg", "B_deg")
 FORCE_NAMES: tuple[str, str, str] = ("T_n", "R_mnm", "B_mnm")
 
 
-class Joints(msgspec.Struct, array_like=True, frozen=True):
+class Joints(msgspec.Struct, array_like=True, frozen=True, forbid_unknown_fields=True):
     """A value per DOF: (T mm, R deg, B deg), or their rates per second.
 
-    Encoded as a 3-element array on the wire.
+    Encoded as an array of exactly 3 numbers on the wire (a shorter or longer one is a decode error:
+    no DOF is ever filled in). ``Joints.ZERO``: all zero.
     """
 
-    T_mm: float = 0.0
-    R_deg: float = 0.0
-    B_deg: float = 0.0
+    ZERO: ClassVar["Joints"]
+    T_mm: float
+    R_deg: float
+    B_deg: float
 
     def as_tuple(self) -> tuple[float, float, float]:
         return (self.T_mm, self.R_deg, self.B_deg)
@@ -49,18 +52,23 @@ class Joints(msgspec.Struct, array_like=True, frozen=True):
         return dict(zip(DOF_NAMES, self.as_tuple()))
 
 
-class Forces(msgspec.Struct, array_like=True, frozen=True):
-    """Force feedback per DOF: T in N, R and B in mN·m."""
+class Forces(msgspec.Struct, array_like=True, frozen=True, forbid_unknown_fields=True):
+    """Force feedback per DOF: T in N, R and B in mN·m (exactly 3 numbers on the wire; ``Forces.ZERO``)."""
 
-    T_n: float = 0.0
-    R_mnm: float = 0.0
-    B_mnm: float = 0.0
+    ZERO: ClassVar["Forces"]
+    T_n: float
+    R_mnm: float
+    B_mnm: float
 
     def as_tuple(self) -> tuple[float, float, float]:
         return (self.T_n, self.R_mnm, self.B_mnm)
 
     def is_finite(self) -> bool:
         return all(math.isfinite(v) for v in self.as_tuple())
+
+
+Joints.ZERO = Joints(0.0, 0.0, 0.0)
+Forces.ZERO = Forces(0.0, 0.0, 0.0)
 
 
 class JointLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):

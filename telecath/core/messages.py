@@ -9,6 +9,7 @@ See docs/protocol.md for the key expressions and the meaning of every field.
 from __future__ import annotations
 
 import enum
+import math
 
 import msgspec
 
@@ -41,6 +42,10 @@ class CouplingPacket(msgspec.Struct, array_like=True, frozen=True):
     e_out: tuple[float, float, float] = (0.0, 0.0, 0.0)
     wave_energy: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
+    def is_finite(self) -> bool:
+        return all(math.isfinite(v) for values in (self.wave, self.e_in, self.e_out, self.wave_energy)
+                   for v in values)
+
 
 class MasterCommand(msgspec.Struct, kw_only=True):
     """Master -> follower setpoint, sent every master tick (stream ``command``)."""
@@ -49,7 +54,7 @@ class MasterCommand(msgspec.Struct, kw_only=True):
     seq: int
     t_send: float
     setpoint: Joints  # follower joint setpoint (T mm, R deg, B deg)
-    velocity: Joints = Joints()  # setpoint rate (mm/s, deg/s, deg/s)
+    velocity: Joints = Joints.ZERO  # setpoint rate (mm/s, deg/s, deg/s)
     engaged: bool = False  # pedal pressed and master engaged
     clutch: bool = False  # operator is repositioning the master (indexing)
     engage_epoch: int = 0  # incremented at every (re-)engage; leaving HOLD needs a new epoch
@@ -105,6 +110,11 @@ class Feedback(msgspec.Struct, kw_only=True):
     coupling: CouplingPacket | None = None  # the follower port's coupling values (docs/coupling.md)
     follower_id: str = ""  # random per follower process: a restarted follower has a new one
 
+    def is_finite(self) -> bool:
+        """Every number the master uses is finite."""
+        return (math.isfinite(self.t_send) and self.force.is_finite() and self.measured.is_finite()
+                and (self.coupling is None or self.coupling.is_finite()))
+
 
 class Heartbeat(msgspec.Struct, kw_only=True):
     """Both ways (stream ``heartbeat``): presence and round-trip time.
@@ -136,7 +146,7 @@ class TipState(msgspec.Struct, kw_only=True):
     position_cm: tuple[float, float, float]
     direction: tuple[float, float, float]
     tip_angle_deg: float = 0.0  # bending angle after the knob's dead zone and hysteresis
-    measured: Joints = Joints()
+    measured: Joints = Joints.ZERO
     command_seq: int = 0
     version: int = PROTOCOL_VERSION
 

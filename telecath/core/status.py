@@ -140,6 +140,8 @@ class MasterStatus(SiteStatus, tag="master"):
     force: NamedForces | None = None
     feedback_age_s: float | None = None
     seq: int = 0
+    dropped: dict[str, int] = {}  # feedback the core would not use, by reason (e.g. feedback:not_finite)
+    alarms: list[str] = []  # latched: foreign_commands (the follower applied a command this master never sent)
 
 
 class HoldEvent(msgspec.Struct):

@@ -111,6 +111,9 @@ class DashboardModel:
         old_faults = set(getattr(previous, "faults", ()) or ())
         for fault in sorted(set(getattr(status, "faults", ()) or ()) - old_faults):
             self._alert(now, "error", f"{site}: fault {fault}")
+        old_alarms = set(getattr(previous, "alarms", ()) or ())
+        for alarm in sorted(set(getattr(status, "alarms", ()) or ()) - old_alarms):
+            self._alert(now, "error", f"{site}: ALARM {alarm}")
         if self._stale.get(site):
             self._alert(now, "info", f"{site}: data again")
             self._stale[site] = False
@@ -202,8 +205,11 @@ def _site_panel(site: str, status: AnyStatus | None, age: float | None, narrow: 
 
 def _site_rows(status: AnyStatus) -> list[tuple[str, str]]:
     if isinstance(status, MasterStatus):
-        return [("handle", _joints(status.handle)), ("setpoint", _joints(status.setpoint)),
+        rows = [("handle", _joints(status.handle)), ("setpoint", _joints(status.setpoint)),
                 ("feedback", _forces(status.force)), ("fb age", _fmt(status.feedback_age_s, " s", 3))]
+        if status.alarms:
+            rows.append(("ALARM", ", ".join(status.alarms)))
+        return rows
     rows = [("commanded", _joints(status.commanded)), ("measured", _joints(status.measured)),
             ("force", _forces(status.force)),
             ("track rms", "  ".join(f"{k} {_fmt(v, '', 3)}" for k, v in status.tracking_error_rms.items()) or "—")]

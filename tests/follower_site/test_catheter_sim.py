@@ -77,10 +77,10 @@ def test_check_command_reports_the_shipped_map(capsys):
 
 def test_sampler_runs_at_its_rate_on_an_absolute_schedule(shipped):
     sim = CatheterSim(shipped, rate_hz=250.0)
-    steps = sum(sim.maybe_step(k * 1e-3, Joints()) for k in range(1000))
+    steps = sum(sim.maybe_step(k * 1e-3, Joints.ZERO) for k in range(1000))
     assert steps == 250
     # after a long stall it resynchronizes instead of bursting
-    assert sim.maybe_step(5.0, Joints()) and not sim.maybe_step(5.001, Joints())
+    assert sim.maybe_step(5.0, Joints.ZERO) and not sim.maybe_step(5.001, Joints.ZERO)
 
 
 def test_tip_follows_the_knob_hysteresis_like_the_map_query(shipped):

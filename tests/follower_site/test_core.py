@@ -12,10 +12,10 @@ from telecath.core.joints import Joints
 from telecath.core.machine import IllegalTransition
 from telecath.core.messages import PROTOCOL_VERSION, MasterCommand, Mode
 
-HERE = Joints()
+HERE = Joints.ZERO
 
 
-def cmd(seq, t, setpoint=HERE, session="s1", engaged=True, epoch=1, velocity=Joints(), version=PROTOCOL_VERSION,
+def cmd(seq, t, setpoint=HERE, session="s1", engaged=True, epoch=1, velocity=Joints.ZERO, version=PROTOCOL_VERSION,
         follower_id=""):
     return MasterCommand(session_id=session, seq=seq, t_send=t, setpoint=setpoint, velocity=velocity,
                          engaged=engaged, engage_epoch=epoch, version=version, follower_id=follower_id)
@@ -247,10 +247,11 @@ joints = st.builds(Joints, anyfloat, anyfloat, anyfloat)
 @given(st.lists(st.tuples(st.sampled_from(["s1", "intruder"]), st.integers(-5, 5), joints, joints,
                           st.booleans(), st.integers(0, 3), finite), max_size=30))
 def test_no_command_sequence_ever_yields_an_unsafe_setpoint(commands):
-    """Whatever arrives, a servoed setpoint is finite, in range, from the bound session and newer."""
+    """Whatever arrives, a servoed setpoint is finite, in range, from the bound session and newer:
+    a higher seq on the same engage epoch, or a newer epoch (which re-bases the seq)."""
     config = SafetyConfig()
     d = engaged()
-    last_seq = d.core.gate.last_seq
+    last = (d.core.engage_epoch, d.core.gate.last_seq)
     t = 0.0
     for session, dseq, setpoint, velocity, engaged_, epoch, dt in commands:
         t += abs(dt) % 0.05
@@ -260,9 +261,9 @@ def test_no_command_sequence_ever_yields_an_unsafe_setpoint(commands):
             sp = out.device.servo
             assert sp.is_finite()
             assert config.limits.position_violation(sp) is None
-            assert seq > last_seq
+            assert (epoch, seq) > last
             assert session == d.core.bound_session
-            last_seq = seq
+            last = (epoch, seq)
 
 
 # ----------------------------------------------------------------------------- lifecycle (issue 13)
@@ -303,3 +304,72 @@ def test_a_new_master_never_takes_over_a_following_follower():
     assert d.core.bound_session == "s1" and d.core.gate.drops["wrong_session"] == 1 and d.mode == Mode.HOLD
     d.at(0.02, cmd(2, 0.02, session="s2"))
     assert d.core.bound_session == "s2" and d.mode == Mode.ENGAGED
+
+
+# ----------------------------------------------------------------------------- receiver-side time (issue 13)
+@pytest.mark.parametrize("t_send", [math.inf, -math.inf])
+def test_an_infinite_send_time_is_not_finite(t_send):
+    d = engaged()
+    d.at(0.001, cmd(2, t_send))
+    assert d.core.gate.drops["not_finite"] == 1
+
+
+def test_a_send_time_from_the_future_is_dropped_and_leaves_the_freshness_reference_alone():
+    """One command with t_send = 1e6 once made the follower drop every real command as stale for 10 s."""
+    d = engaged(max_age_s=0.1)
+    d.at(0.001, cmd(2, 1e6))
+    assert d.core.gate.drops["future"] == 1
+    for seq in range(3, 50):
+        t = seq * 0.001
+        assert d.at(t, cmd(seq, t)).device.servo == HERE, seq
+    assert "stale" not in d.core.gate.drops and d.mode == Mode.ENGAGED
+
+
+def test_a_sender_cannot_buy_itself_a_long_interval_for_a_jump():
+    """0 -> 100 mm "in 10 s" by a t_send 10 s ahead once passed the implied-speed check (10 mm/s): a
+    send interval longer than the arrival interval plus max_age is a send time from the future."""
+    d = engaged(max_age_s=0.1)
+    out = d.at(0.001, cmd(2, 10.0, setpoint=Joints(100.0, 0, 0)))
+    assert out.device.servo is None and d.core.applied_seq == 1 and d.core.gate.drops == {"future": 1}
+
+
+def test_a_seq_far_ahead_cannot_lock_the_master_out_a_new_epoch_rebases():
+    """A seq of 2^63 with the bound session id once locked the real master out for good."""
+    d = engaged(watchdog_s=0.1)
+    d.at(0.001, cmd(2**63, 0.001))  # forged (or corrupt): accepted, it is the bound session's newest
+    for seq in range(3, 10):
+        d.at(seq * 0.001, cmd(seq, seq * 0.001))
+    assert d.core.gate.drops["stale_seq"] == 7
+    d.at(0.2)
+    assert d.mode == Mode.HOLD  # the real commands stopped counting: the watchdog held
+    out = d.at(0.25, cmd(10, 0.25, epoch=2))  # the master re-engages on a new epoch
+    assert d.mode == Mode.ENGAGED and out.device.servo == HERE
+    assert d.at(0.251, cmd(11, 0.251, epoch=2)).device.servo == HERE
+
+
+def test_a_nan_in_a_coupling_packet_never_reaches_the_servo():
+    from telecath.core.messages import CouplingPacket
+
+    d = engaged()
+    bad = CouplingPacket(kind="tdpa", e_in=(math.nan, 0.0, 0.0))
+    c = cmd(2, 0.001)
+    import msgspec
+
+    d.at(0.001, msgspec.structs.replace(c, coupling=bad))
+    assert d.core.gate.drops["not_finite"] == 1 and d.core.applied_seq == 1
+
+
+def test_only_commands_that_pass_the_gate_are_reported_for_the_link_statistics():
+    """Packets that failed validation once counted in link loss and reordering."""
+    d = engaged()
+    good = cmd(2, 0.001)
+    out = d.at(0.001, cmd(2, 0.001, setpoint=Joints(math.nan, 0, 0)), cmd(10**9, 0.001, session="intruder"), good,
+               cmd(1, 0.001))
+    assert out.accepted == [(good, 0.001)]
+
+
+def test_only_the_bound_masters_heartbeats_count():
+    d = Driver()
+    assert d.core.heartbeat_counts("anyone")  # unbound: the next master's round trip is useful
+    d.at(0.0, cmd(1, 0.0))
+    assert d.core.heartbeat_counts("s1") and not d.core.heartbeat_counts("intruder")

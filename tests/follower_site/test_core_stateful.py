@@ -179,7 +179,10 @@ class FollowerCoreMachine(RuleBasedStateMachine):
         # Newer than everything servoed from that session, and of no older engage epoch.
         if cmd.session_id in self.applied:
             seq_max, epoch_max = self.applied[cmd.session_id]
-            assert cmd.seq > seq_max, f"servoed seq {cmd.seq} of {cmd.session_id} after seq {seq_max}"
+            # within an epoch seqs only grow; a new engage epoch re-bases them (a seq far ahead cannot lock out)
+            assert (cmd.engage_epoch, cmd.seq) > (epoch_max, seq_max), \
+                f"servoed seq {cmd.seq} (epoch {cmd.engage_epoch}) of {cmd.session_id} after seq {seq_max} " \
+                f"(epoch {epoch_max})"
             assert cmd.engage_epoch >= epoch_max, \
                 f"servoed epoch {cmd.engage_epoch} of {cmd.session_id} after its epoch {epoch_max}"
         if cmd.session_id == bound_before:

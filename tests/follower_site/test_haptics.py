@@ -19,18 +19,18 @@ def test_servo_response_must_be_a_fraction():
 
 def test_not_engaged_leaves_the_device_alone_and_engaging_starts_where_the_follower_is():
     h = FollowerHaptics("tdpa", rate_hz=1000.0)
-    assert h.step(0.0, Mode.IDLE, None, 0, None, None, Joints(5.0, 0, 0), Forces()) is None
-    out = h.step(0.001, Mode.ENGAGED, "s", 1, None, None, Joints(5.0, 1.0, 2.0), Forces())
+    assert h.step(0.0, Mode.IDLE, None, 0, None, None, Joints(5.0, 0, 0), Forces.ZERO) is None
+    out = h.step(0.001, Mode.ENGAGED, "s", 1, None, None, Joints(5.0, 1.0, 2.0), Forces.ZERO)
     assert out.as_tuple() == pytest.approx((5.0, 1.0, 2.0))
 
 
 def test_the_coupling_integrates_over_the_real_time_between_ticks():
     """A stalled loop: the drift correction moves as far as the elapsed time allows."""
     h = FollowerHaptics("tdpa", rate_hz=1000.0)
-    a = h.step(0.000, Mode.ENGAGED, "s", 1, Joints(1.0, 0, 0), None, Joints(), Forces())  # 1 mm behind
+    a = h.step(0.000, Mode.ENGAGED, "s", 1, Joints(1.0, 0, 0), None, Joints.ZERO, Forces.ZERO)  # 1 mm behind
     gain = h.coupling.params[0].drift_gain
     h.coupling.states[0] = replace(h.coupling.states[0], peer_e_in=1e-5)  # a budget to spend
-    b = h.step(0.005, Mode.ENGAGED, "s", 1, None, None, Joints(a.T_mm, 0, 0), Forces())  # 5 ms later
+    b = h.step(0.005, Mode.ENGAGED, "s", 1, None, None, Joints(a.T_mm, 0, 0), Forces.ZERO)  # 5 ms later
     assert b.T_mm - a.T_mm == pytest.approx(gain * (1.0 - a.T_mm) * 0.005, rel=1e-6)
 
 

@@ -64,7 +64,7 @@ def test_an_unhomed_device_ignores_setpoints():
     dev.servo_jp(Joints(10.0, 0, 0))
     dev.update(0.0)
     dev.update(0.1)
-    assert dev.faults() == ["not_homed"] and dev.setpoint_js() == Joints()
+    assert dev.faults() == ["not_homed"] and dev.setpoint_js() == Joints.ZERO
 
 
 def test_homing_failure_is_reported():
@@ -190,7 +190,7 @@ def test_feeder_status_travels_in_the_follower_state():
     site = FollowerSite.__new__(FollowerSite)  # only the reporting helper, no Zenoh session
     site._mechanism = dev
     feeder = site._feeder_state()
-    state = FollowerState(session_id="", seq=1, t_send=0.0, mode=Mode.ENGAGED, measured=Joints(), commanded=Joints(),
+    state = FollowerState(session_id="", seq=1, t_send=0.0, mode=Mode.ENGAGED, measured=Joints.ZERO, commanded=Joints.ZERO,
                           feeder=feeder)
     decoded = decoder_for("state").decode(encode(state))
     assert decoded.feeder.phase == dev.state.phase.value == "DRIVE"

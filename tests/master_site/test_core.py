@@ -20,12 +20,12 @@ class Driver:
         config.setdefault("scale", Joints(2.0, 1.0, 1.0))
         config.setdefault("auto_reengage_s", 0.5)
         self.core = MasterCore(SID, MasterCoreConfig(**config))
-        self.handle = Joints()
+        self.handle = Joints.ZERO
         self.pedal = True
         self.fb_seq = 0
         self.events = []
 
-    def feedback(self, measured=Joints(), mode=Mode.ENGAGED, epoch=None, session=SID, follower_id="f1"):
+    def feedback(self, measured=Joints.ZERO, mode=Mode.ENGAGED, epoch=None, session=SID, follower_id="f1"):
         self.fb_seq += 1
         epoch = self.core.engage_epoch if epoch is None else epoch
         return Feedback(session_id=session, seq=self.fb_seq, t_send=0.0, force=Forces(1.0, 0.0, 0.0),
@@ -41,7 +41,7 @@ class Driver:
     def mode(self):
         return self.core.mode
 
-    def engaged(self, measured=Joints()):
+    def engaged(self, measured=Joints.ZERO):
         self.at(0.0, self.feedback(measured, Mode.IDLE, epoch=0))
         out = self.at(0.001, self.feedback(measured, Mode.ENGAGED, epoch=1))
         assert self.mode == MasterMode.ENGAGED
@@ -62,7 +62,7 @@ def test_sim_device_implements_protocol():
 def test_does_not_engage_before_hearing_from_the_follower():
     d = Driver()
     out = d.at(0.0)
-    assert out.command.engaged is False and d.mode == MasterMode.IDLE and out.force == Forces()
+    assert out.command.engaged is False and d.mode == MasterMode.IDLE and out.force == Forces.ZERO
 
 
 def test_engage_indexes_so_the_follower_does_not_jump_then_waits_for_its_confirmation():
@@ -83,7 +83,7 @@ def test_engage_indexes_so_the_follower_does_not_jump_then_waits_for_its_confirm
 
 def test_stale_feedback_does_not_index_an_engage():
     d = Driver()
-    d.core.step(0.0, MasterInbox([(d.feedback(), 0.0)]), MasterReading(Joints(), pedal=False))
+    d.core.step(0.0, MasterInbox([(d.feedback(), 0.0)]), MasterReading(Joints.ZERO, pedal=False))
     d.at(0.3)  # the feedback is 0.3 s old: older than feedback_timeout_s
     assert d.mode == MasterMode.IDLE
 
@@ -94,7 +94,7 @@ def test_feedback_bound_to_another_master_indexes_an_engage_but_never_confirms_i
     out = d.at(0.0, d.feedback(Joints(3.0, 0, 0), Mode.HOLD, epoch=1, session="dead-master"))
     assert d.mode == MasterMode.ENGAGING and out.command.engaged and out.command.setpoint == Joints(3.0, 0, 0)
     out = d.at(0.001, d.feedback(Joints(3.0, 0, 0), Mode.HOLD, epoch=1, session="dead-master"))
-    assert d.mode == MasterMode.ENGAGING and out.force == Forces()  # its HOLD and force are not ours
+    assert d.mode == MasterMode.ENGAGING and out.force == Forces.ZERO  # its HOLD and force are not ours
     d.at(0.002, d.feedback(Joints(3.0, 0, 0), Mode.ENGAGED, epoch=1))
     assert d.mode == MasterMode.ENGAGED
 
@@ -123,11 +123,11 @@ def test_pedal_clutching_every_dof_disengages_and_reengages_with_a_new_epoch():
     d.handle = Joints(20.0, 0.0, 0.0)
     out = d.at(0.002, d.feedback())
     assert d.mode == MasterMode.CLUTCH and out.command.engaged is False and out.command.clutch
-    assert out.force == Forces()
+    assert out.force == Forces.ZERO
     d.pedal = True
     out = d.at(0.003, d.feedback())
     assert d.mode == MasterMode.ENGAGING
-    assert out.command.engaged and out.command.engage_epoch == 2 and out.command.setpoint == Joints()
+    assert out.command.engaged and out.command.engage_epoch == 2 and out.command.setpoint == Joints.ZERO
 
 
 def test_scale_changes_while_running_without_a_jump():
@@ -181,7 +181,7 @@ def test_silence_loses_the_follower_and_its_return_needs_a_new_engage():
     d = Driver()
     d.engaged()
     out = d.at(0.21)
-    assert d.mode == MasterMode.ENGAGED and out.force == Forces()  # too old to render, not yet lost
+    assert d.mode == MasterMode.ENGAGED and out.force == Forces.ZERO  # too old to render, not yet lost
     out = d.at(0.3)
     assert d.mode == MasterMode.FOLLOWER_LOST and not out.command.engaged
     d.at(0.7, d.feedback())
@@ -227,3 +227,51 @@ def test_feedback_older_than_a_quarter_second_loses_the_follower():
     assert d.mode == MasterMode.ENGAGED
     d.at(0.26)
     assert d.mode == MasterMode.FOLLOWER_LOST
+
+
+@pytest.mark.parametrize("field", ["force", "measured", "coupling", "t_send"])
+def test_non_finite_feedback_is_ignored_and_counted(field):
+    import math
+
+    import msgspec
+
+    from telecath.core.messages import CouplingPacket
+
+    d = Driver()
+    d.engaged()
+    good = d.core.feedback[0]
+    bad_value = {"force": Forces(math.nan, 0, 0), "measured": Joints(0, math.inf, 0),
+                 "coupling": CouplingPacket(kind="tdpa", wave=(math.nan, 0, 0)), "t_send": math.nan}[field]
+    bad = msgspec.structs.replace(d.feedback(), **{field: bad_value})
+    out = d.at(0.002, bad)
+    assert d.core.feedback[0] is good and d.core.dropped == {"feedback:not_finite": 1}
+    assert all(math.isfinite(v) for v in out.force.as_tuple())
+
+
+def test_the_master_raises_an_alarm_when_the_follower_applies_commands_it_never_sent():
+    """A forger with our session id (seq far ahead): the follower reports applying a seq we never sent."""
+    d = Driver()
+    d.engaged()
+    assert d.core.alarms == []
+    fb = d.feedback()
+    import msgspec
+
+    d.at(0.002, msgspec.structs.replace(fb, command_seq=2**63))
+    assert d.core.alarms == ["foreign_commands"]
+    d.at(0.003, d.feedback())  # latched: it stays until the operator has seen it (a restart)
+    assert d.core.alarms == ["foreign_commands"]
+
+
+def test_feedback_bound_to_another_master_raises_no_alarm():
+    d = Driver()
+    fb = d.feedback(Joints.ZERO, Mode.HOLD, epoch=1, session="dead-master")
+    import msgspec
+
+    d.at(0.0, msgspec.structs.replace(fb, command_seq=10**6))
+    assert d.core.alarms == []
+
+
+def test_only_heartbeats_of_a_follower_bound_to_us_or_unbound_count():
+    d = Driver()
+    assert d.core.heartbeat_counts(SID) and d.core.heartbeat_counts("")
+    assert not d.core.heartbeat_counts("another-master")

@@ -13,7 +13,7 @@ NO_HAND = (HandImpedance(0, 0, 0),) * 3
 
 
 def still(_t):
-    return Joints(), Joints()
+    return Joints.ZERO, Joints.ZERO
 
 
 def test_implements_the_protocol():
@@ -60,7 +60,7 @@ def test_positions_are_quantized_to_encoder_counts():
 
 def test_the_hand_pulls_the_handle_to_its_target_and_the_pedal_follows_the_foot():
     def target(_t):
-        return Joints(5.0, 0.0, 0.0), Joints()
+        return Joints(5.0, 0.0, 0.0), Joints.ZERO
 
     dev = HapticMasterDevice(ImpedanceOperator(target, pedal_up=((0.5, 0.7),)))
     for k in range(3001):

@@ -11,20 +11,20 @@ DT = 1e-3
 def test_engage_indexes_so_the_setpoint_equals_the_follower():
     cfg = mapping.MappingConfig()
     s = mapping.engage(cfg, mapping.initial_state(cfg), Joints(10.0, 5.0, 1.0), Joints(40.0, -3.0, 2.0))
-    s, sp, _, _ = mapping.step(cfg, s, Joints(10.0, 5.0, 1.0), Joints(), True, DT)
+    s, sp, _, _ = mapping.step(cfg, s, Joints(10.0, 5.0, 1.0), Joints.ZERO, True, DT)
     assert sp == Joints(40.0, -3.0, 2.0)
 
 
 def test_indexing_lets_a_50_mm_rail_command_150_mm_without_jumps():
     cfg = mapping.MappingConfig()
-    s = mapping.engage(cfg, mapping.initial_state(cfg), Joints(), Joints())
+    s = mapping.engage(cfg, mapping.initial_state(cfg), Joints.ZERO, Joints.ZERO)
     setpoints = []
     for _stroke in range(3):
         for h in range(0, 51):  # push the handle along the whole rail with the pedal down
-            s, sp, _, _ = mapping.step(cfg, s, Joints(float(h), 0, 0), Joints(), True, DT)
+            s, sp, _, _ = mapping.step(cfg, s, Joints(float(h), 0, 0), Joints.ZERO, True, DT)
             setpoints.append(sp.T_mm)
         for h in range(50, -1, -1):  # pedal up: bring the handle back; the follower holds
-            s, sp, _, _ = mapping.step(cfg, s, Joints(float(h), 0, 0), Joints(), False, DT)
+            s, sp, _, _ = mapping.step(cfg, s, Joints(float(h), 0, 0), Joints.ZERO, False, DT)
             setpoints.append(sp.T_mm)
     assert setpoints[-1] == pytest.approx(150.0)
     assert max(abs(b - a) for a, b in zip(setpoints, setpoints[1:])) <= 1.0 + 1e-9
@@ -32,7 +32,7 @@ def test_indexing_lets_a_50_mm_rail_command_150_mm_without_jumps():
 
 def test_the_knob_stays_connected_while_the_pedal_is_up():
     cfg = mapping.MappingConfig()
-    s = mapping.engage(cfg, mapping.initial_state(cfg), Joints(), Joints())
+    s = mapping.engage(cfg, mapping.initial_state(cfg), Joints.ZERO, Joints.ZERO)
     s, sp, _, v = mapping.step(cfg, s, Joints(5.0, 5.0, 5.0), Joints(1.0, 1.0, 1.0), False, DT)
     assert sp == Joints(0.0, 0.0, 5.0)
     assert v == Joints(0.0, 0.0, 1.0)  # clutched DOFs exchange no power with the coupling
@@ -40,20 +40,20 @@ def test_the_knob_stays_connected_while_the_pedal_is_up():
 
 def test_scale_change_at_run_time_keeps_the_setpoint_continuous():
     cfg = mapping.MappingConfig(scale=Joints(1.0, 1.0, 1.0))
-    s = mapping.engage(cfg, mapping.initial_state(cfg), Joints(), Joints())
-    s, sp, _, _ = mapping.step(cfg, s, Joints(4.0, 0, 0), Joints(), True, DT)
+    s = mapping.engage(cfg, mapping.initial_state(cfg), Joints.ZERO, Joints.ZERO)
+    s, sp, _, _ = mapping.step(cfg, s, Joints(4.0, 0, 0), Joints.ZERO, True, DT)
     s = mapping.set_scale(s, Joints(4.0, 0, 0), 0, 3.0)
-    s, sp2, _, _ = mapping.step(cfg, s, Joints(4.0, 0, 0), Joints(), True, DT)
+    s, sp2, _, _ = mapping.step(cfg, s, Joints(4.0, 0, 0), Joints.ZERO, True, DT)
     assert sp2.T_mm == sp.T_mm == 4.0
     s, sp3, _, v = mapping.step(cfg, s, Joints(5.0, 0, 0), Joints(2.0, 0, 0), True, DT)
     assert sp3.T_mm == 7.0 and v.T_mm == 6.0
     with pytest.raises(ValueError):
-        mapping.set_scale(s, Joints(), 1, 0.0)
+        mapping.set_scale(s, Joints.ZERO, 1, 0.0)
 
 
 def test_rate_limit_keeps_the_setpoint_within_the_followers_speed():
     cfg = mapping.MappingConfig(max_speed=mapping.FOLLOWER_SPEED)
-    s = mapping.engage(cfg, mapping.initial_state(cfg), Joints(), Joints())
-    s, sp, rate, _ = mapping.step(cfg, s, Joints(10.0, 0, 0), Joints(), True, DT)
+    s = mapping.engage(cfg, mapping.initial_state(cfg), Joints.ZERO, Joints.ZERO)
+    s, sp, rate, _ = mapping.step(cfg, s, Joints(10.0, 0, 0), Joints.ZERO, True, DT)
     assert sp.T_mm == pytest.approx(mapping.FOLLOWER_SPEED.T_mm * DT)
     assert rate.T_mm == pytest.approx(mapping.FOLLOWER_SPEED.T_mm)

@@ -22,7 +22,7 @@ def test_friction_opposes_motion():
     assert t < 0 and r < 0
     t, r = fr.forces(Joints(-10.0, -30.0, 0.0))
     assert t > 0 and r > 0
-    assert fr.forces(Joints()) == (0.0, 0.0)
+    assert fr.forces(Joints.ZERO) == (0.0, 0.0)
 
 
 def test_knob_load_resists_bending_and_is_small_in_the_dead_zone():
@@ -41,5 +41,5 @@ def test_environment_combines_the_sources():
                              friction=InsertionFriction(coulomb_n=0.0, viscous_n_s_per_m=0.0,
                                                         rotation_coulomb_mnm=0.0, rotation_viscous_mnm_s_per_rad=0.0),
                              knob=None)
-    f = env.forces(Joints(12.0, 0.0, 20.0), Joints())
+    f = env.forces(Joints(12.0, 0.0, 20.0), Joints.ZERO)
     assert f.T_n == pytest.approx(-1.0) and f.R_mnm == 0.0 and f.B_mnm == 0.0

@@ -123,3 +123,11 @@ def test_sparkline():
 def test_refresh_is_capped_at_10_hz():
     with pytest.raises(UserError, match="--refresh"):
         DashboardRunner(observer=None, model=DashboardModel("s", 0.0), refresh_hz=30)
+
+
+def test_a_master_alarm_is_an_error_alert_and_shown_in_its_panel():
+    model = model_with_data(now=1.0)
+    model.ingest("master", replace(MASTER, alarms=["foreign_commands"]), 2.0)
+    assert ("error", "master: ALARM foreign_commands") in [(a.level, a.text) for a in model.alerts]
+    assert "ALARM" in capture(render(model.snapshot(2.0), 120)) and "foreign_commands" in capture(
+        render(model.snapshot(2.0), 120))

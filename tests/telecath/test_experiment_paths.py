@@ -121,7 +121,7 @@ def test_timeline_respects_the_speed_limits_given_at_run_time():
 def test_timeline_passes_every_waypoint_and_starts_at_rest():
     scenario = parse_scenario(TINY, "tiny.toml")
     motion = ScenarioMotion(scenario)
-    assert motion(0.0) == (Joints(), Joints())
+    assert motion(0.0) == (Joints.ZERO, Joints.ZERO)
     assert motion(scenario.lead_in_s * 0.9)[0] == scenario.start
     assert [s.section for s in motion.segments] == ["setup", "cycle", "cycle", "cycle", "cycle", "teardown"]
     assert [s.repeat for s in motion.segments] == [-1, 0, 0, 1, 1, -1]
@@ -129,7 +129,7 @@ def test_timeline_passes_every_waypoint_and_starts_at_rest():
         position, velocity = motion(seg.t_move_end - 1e-9)
         assert np.allclose(position.as_tuple(), seg.end.as_tuple(), atol=1e-6)
         assert np.allclose(velocity.as_tuple(), 0.0, atol=1e-3)
-    assert motion(motion.duration_s + 5)[0] == Joints()
+    assert motion(motion.duration_s + 5)[0] == Joints.ZERO
     start, end = motion.cycle_window(1)
     assert start == motion.segments[3].t0 and end == motion.segments[4].t_end
     assert motion.segment_at(0.1) is None and motion.segment_at(motion.duration_s + 1) is None

@@ -58,4 +58,15 @@ def test_old_senders_without_newer_fields_still_decode():
     """Schema evolution: fields appended with defaults may be absent on the wire."""
     old = msgspec.msgpack.encode({"session_id": "a", "seq": 1, "t_send": 0.0, "setpoint": [1.0, 2.0, 3.0]})
     decoded = decoder_for("command").decode(old)
-    assert decoded.engage_epoch == 0 and decoded.engaged is False and decoded.velocity == Joints()
+    assert decoded.engage_epoch == 0 and decoded.engaged is False and decoded.velocity == Joints.ZERO
+
+
+@pytest.mark.parametrize("stream, field", [("command", "setpoint"), ("command", "velocity"),
+                                           ("feedback", "measured"), ("feedback", "force")])
+def test_a_joint_array_of_the_wrong_length_is_a_decode_error(stream, field):
+    """A 2-element setpoint once decoded as valid (the third DOF silently 0)."""
+    fields = {"session_id": "a", "seq": 1, "t_send": 0.0, "setpoint": [1.0, 2.0, 3.0], "measured": [1.0, 2.0, 3.0],
+              "force": [0.0, 0.0, 0.0]}
+    for bad in ([1.0, 2.0], [1.0, 2.0, 3.0, 4.0], []):
+        with pytest.raises(msgspec.ValidationError):
+            decoder_for(stream).decode(msgspec.msgpack.encode({**fields, field: bad}))

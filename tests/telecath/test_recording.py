@@ -75,8 +75,8 @@ def sample_messages(n: int) -> list[tuple[str, bytes]]:
                 session_id="a" * 16, seq=i, t_send=i * 1e-3, force=Forces(0.5, 1.0, 2.0),
                 measured=Joints(i * 0.1, 2.0, -3.0), command_seq=i, mode=Mode.ENGAGED))),
             (f"telecath/{SESSION}/follower/state", encode(FollowerState(
-                session_id="a" * 16, seq=i, t_send=i * 1e-3, mode=Mode.ENGAGED, measured=Joints(),
-                commanded=Joints(), faults=["none"] if i % 2 else []))),
+                session_id="a" * 16, seq=i, t_send=i * 1e-3, mode=Mode.ENGAGED, measured=Joints.ZERO,
+                commanded=Joints.ZERO, faults=["none"] if i % 2 else []))),
             (f"telecath/{SESSION}/master/heartbeat", encode(Heartbeat(
                 site="master", session_id="a" * 16, seq=i, t_send=i * 1e-3, echo_t_send=0.5))),
             (f"telecath/{SESSION}/follower/tip", encode(TipState(

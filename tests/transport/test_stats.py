@@ -1,3 +1,5 @@
+import math
+
 import pytest
 
 from telecath.core.messages import Heartbeat
@@ -75,3 +77,26 @@ def test_heartbeat_ignores_own_site_and_bogus_echo():
     future_echo = Heartbeat(site="follower", session_id="s", seq=1, t_send=1.0, echo_t_send=99.0)
     assert master.incoming(future_echo, 2.0) is None
     assert master.rtt.count == 0
+
+
+@pytest.mark.parametrize("field, value", [("echo_t_send", math.nan), ("echo_hold_s", math.nan),
+                                          ("echo_t_send", -math.inf), ("echo_hold_s", -1e9),
+                                          ("echo_hold_s", math.inf)])
+def test_an_absurd_echo_never_reaches_the_rtt_estimate(field, value):
+    """One heartbeat with a NaN echo once made the smoothed RTT (and the TDPA tank size) NaN for good."""
+    master = HeartbeatExchange("master")
+    hb = master.outgoing("s", now=1.0)
+    fields = dict(site="follower", session_id="s", seq=1, t_send=5.0, echo_t_send=hb.t_send, echo_hold_s=0.001)
+    fields[field] = value
+    assert master.incoming(Heartbeat(**fields), 1.01) is None
+    assert master.rtt.count == 0 and master.rtt.smoothed_s is None
+    good = Heartbeat(site="follower", session_id="s", seq=2, t_send=5.1, echo_t_send=hb.t_send, echo_hold_s=0.001)
+    assert master.incoming(good, 1.02) == pytest.approx(0.019)
+    assert master.rtt.smoothed_s == pytest.approx(0.019)
+
+
+def test_a_round_trip_longer_than_a_minute_is_no_sample():
+    master = HeartbeatExchange("master")
+    master.outgoing("s", now=0.0)
+    late = Heartbeat(site="follower", session_id="s", seq=1, t_send=5.0, echo_t_send=0.0, echo_hold_s=0.0)
+    assert master.incoming(late, 120.0) is None and master.rtt.count == 0
