@@ -10,6 +10,7 @@ site's default device.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field, replace
 
 import msgspec
@@ -79,6 +80,9 @@ class MechanismConfig:
         return cls(drives=drives, stroke_mm=stroke_mm, limits=msgspec.structs.replace(limits, max_speed=speeds), **kwargs)
 
 
+FAULT_LOG_KEPT = 100  # the newest mechanism faults kept for the summary (all are counted)
+
+
 class MechanismFollowerDevice:
     """Handler + feeder behind the sequencer. Call :meth:`home` before the loop starts."""
 
@@ -93,7 +97,8 @@ class MechanismFollowerDevice:
         self._min_closed: int | None = None
         self._max_strain = 0.0
         self._max_twist = 0.0
-        self._fault_log: list[dict] = []
+        self._fault_log: deque[dict] = deque(maxlen=FAULT_LOG_KEPT)
+        self._fault_count = 0
 
     # ------------------------------------------------------------------ homing
     def home(self, timeout_s: float = 120.0) -> None:
@@ -156,7 +161,7 @@ class MechanismFollowerDevice:
         self.mcu.set_grippers(out.cart_closed, out.forward_closed)
         if state.faults != before:
             for name in state.faults[len(before):]:
-                self._fault_log.append({"t": round(reading.t, 4), "fault": name, "phase": state.phase.value})
+                self._log_fault(reading.t, name)
             self._target = self.measured_js()
         if state.phase == seq.Phase.HOLD:  # where the brakes are taking it
             self._target = Joints(state.T.p, state.R.p, state.B.p)
@@ -167,6 +172,11 @@ class MechanismFollowerDevice:
 
     def close(self) -> None:
         pass
+
+    def _log_fault(self, t: float, name: str) -> None:
+        phase = self._state.phase.value if self._state is not None else "NOT_HOMED"
+        self._fault_log.append({"t": round(t, 4), "fault": name, "phase": phase})
+        self._fault_count += 1
 
     # ------------------------------------------------------------------ MechanismReporting
     @property
@@ -211,6 +221,7 @@ class MechanismFollowerDevice:
             "max_shaft_strain_mm": round(self._max_strain, 4),
             "max_rotation_desync_deg": round(self._max_twist, 4),
             "faults": list(self._fault_log),
+            "fault_count": self._fault_count,
             "phase": s.phase.value if s is not None else "NOT_HOMED",
             "stroke_mm": round(self.config.stroke_mm, 4),
             "limits": {"max_strain_mm": self.seq_config.max_strain_mm,

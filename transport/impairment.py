@@ -156,6 +156,9 @@ class ImpairmentModel:
         return times
 
 
+MAX_PENDING = 20_000  # items in flight across a site's streams: about 15 s of delay on its 1.2 kHz of messages
+
+
 class DelayLine:
     """Holds items until their due time and hands them to their callback, in due order.
 
@@ -163,8 +166,13 @@ class DelayLine:
     and must be quick (they drop the item into a mailbox).
     """
 
-    def __init__(self, clock: Callable[[], float] = time.monotonic):
+    def __init__(self, clock: Callable[[], float] = time.monotonic, max_pending: int = MAX_PENDING,
+                 on_drop: Callable[[], None] = lambda: None):
+        """max_pending: items held at most; one more is dropped (``dropped``, ``on_drop()``), never queued."""
         self._clock = clock
+        self._max_pending = max_pending
+        self._on_drop = on_drop
+        self.dropped = 0
         self._heap: list[tuple[float, int, Callable, object]] = []
         self._counter = itertools.count()
         self._cv = threading.Condition()
@@ -174,6 +182,10 @@ class DelayLine:
 
     def schedule(self, due: float, callback: Callable[[object], None], item: object) -> None:
         with self._cv:
+            if len(self._heap) >= self._max_pending:
+                self.dropped += 1
+                self._on_drop()
+                return
             heapq.heappush(self._heap, (due, next(self._counter), callback, item))
             if self._heap[0][0] == due:
                 self._cv.notify()

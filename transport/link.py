@@ -48,6 +48,11 @@ STREAM_QOS: dict[str, StreamQoS] = {
 }
 
 
+# The largest site message is a few hundred bytes (FollowerState with a feeder): anything far larger
+# on a site's key is garbage or a flood, dropped in the callback before it is copied or decoded.
+MAX_PAYLOAD_BYTES = 64 * 1024
+
+
 def direction_between(sender_site: str, receiver_site: str) -> str:
     if (sender_site, receiver_site) == ("master", "follower"):
         return "master_to_follower"
@@ -113,6 +118,9 @@ class TypedSubscriber:
         self._sub = link.session.declare_subscriber(self.key, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        if len(sample.payload) > MAX_PAYLOAD_BYTES:  # never copied, never decoded
+            self._drops.add(f"{self.stream}:oversize")
+            return
         self.inlet.push(sample.payload.to_bytes())
 
     def _deliver(self, payload: bytes) -> None:
@@ -144,7 +152,8 @@ class SiteLink:
         self.profile = profile or ImpairmentProfile()
         self.clock = clock
         self.drops = DropCounter()
-        self.delay_line = None if self.profile.is_zero() else DelayLine(clock)
+        self.delay_line = None if self.profile.is_zero() else DelayLine(
+            clock, on_drop=lambda: self.drops.add("impairment:delay_line_full"))
         self.subscribers: dict[str, TypedSubscriber] = {}
         self._closables: list = []
 

@@ -164,7 +164,8 @@ class FeederTotals(msgspec.Struct):
     min_grippers_closed: int | None = None
     max_shaft_strain_mm: float = 0.0
     max_rotation_desync_deg: float = 0.0
-    faults: list[dict[str, object]] = []  # {t, fault, phase}
+    faults: list[dict[str, object]] = []  # {t, fault, phase}: the newest 100
+    fault_count: int = 0  # all of them
     phase: str = ""
     stroke_mm: float = 0.0
     limits: dict[str, float] = {}

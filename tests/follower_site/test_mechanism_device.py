@@ -6,7 +6,7 @@ import pytest
 from follower_site import sequencer as seq
 from follower_site.device import FollowerDevice, GripState, MechanismReporting
 from follower_site.mcu_sim import McuSim
-from follower_site.mechanism_device import SIM_START, MechanismConfig, MechanismFollowerDevice
+from follower_site.mechanism_device import FAULT_LOG_KEPT, SIM_START, MechanismConfig, MechanismFollowerDevice
 from telecath.core.joints import Joints
 from telecath.core.messages import FollowerState, Mode, decoder_for, encode
 
@@ -217,3 +217,12 @@ def test_a_host_stall_in_any_phase_is_no_mechanism_fault(phase, stall_s):
     assert dev.faults() == [] and dev.state.phase != seq.Phase.HOLD
     assert dev.measured_js().T_mm == pytest.approx(30.0, abs=0.05)
     assert clock.min_holding >= 1  # the shaft was held throughout
+
+
+def test_the_fault_log_keeps_the_newest_and_counts_them_all():
+    dev = device()
+    for k in range(3 * FAULT_LOG_KEPT):
+        dev._log_fault(float(k), f"limit:test{k}")
+    totals = dev.feeder_summary()
+    assert len(totals["faults"]) == FAULT_LOG_KEPT and totals["fault_count"] == 3 * FAULT_LOG_KEPT
+    assert totals["faults"][-1]["fault"] == f"limit:test{3 * FAULT_LOG_KEPT - 1}"

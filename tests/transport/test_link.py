@@ -134,3 +134,41 @@ def test_shipped_profiles_load():
     for path in (Path(__file__).resolve().parents[2] / "deploy" / "profiles").glob("*.toml"):
         profile = load_profile(path)
         assert not profile.is_zero()
+
+
+def test_an_oversized_payload_is_dropped_and_counted_before_decoding(zenoh_pair):
+    """Ten 8 MiB payloads on the command key once cost 655 loop overruns: none is decoded now."""
+    a, b = zenoh_pair
+    sender = SiteLink(a, "t", "master")
+    receiver = SiteLink(b, "t", "follower")
+    got = []
+    sub = receiver.subscribe("master", "command", lambda m, t: got.append(m))
+    pub = sender.publisher("command")
+    _wait_matched(pub, receiver, sub)
+    raw = a.declare_publisher("telecath/t/master/command")
+    big = b"\x00" * (8 << 20)
+    deadline = time.monotonic() + 5
+    while receiver.drops.as_dict().get("command:oversize", 0) < 1:
+        assert time.monotonic() < deadline, "no oversize drop counted"
+        raw.put(big)
+    pub.put(_command(7))
+    deadline = time.monotonic() + 5
+    while not any(m.seq == 7 for m in got):
+        assert time.monotonic() < deadline, "a normal command after the flood did not arrive"
+        time.sleep(0.01)
+    assert receiver.drops.as_dict().get("command:decode", 0) == 0  # dropped by size, never decoded
+    raw.undeclare()
+    sender.close()
+    receiver.close()
+
+
+def test_the_delay_line_is_bounded_and_counts_what_it_drops():
+    from transport.impairment import DelayLine
+
+    line = DelayLine(max_pending=3)
+    try:
+        for k in range(5):
+            line.schedule(time.monotonic() + 60.0, lambda item: None, k)
+        assert line.pending() == 3 and line.dropped == 2
+    finally:
+        line.close()
