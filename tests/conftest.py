@@ -10,8 +10,10 @@ import sys
 import threading
 from pathlib import Path
 
+import msgspec
 import pytest
 
+from telecath.core.status import decode_status
 from transport.ports import free_tcp_port
 from transport.session import TransportConfig, open_session
 
@@ -109,3 +111,14 @@ def short_scenario(tmp_path):
     path = tmp_path / "short.toml"
     path.write_text(SHORT_SCENARIO)
     return path
+
+
+def site_status(z, session: str, site: str):
+    """One site's status over Zenoh session ``z``, typed (``telecath.core.status``), or None."""
+    for reply in z.get(f"telecath/{session}/{site}/status", timeout=2.0):
+        if reply.ok is not None:
+            try:
+                return decode_status(reply.ok.payload.to_bytes())
+            except msgspec.ValidationError:
+                return None
+    return None

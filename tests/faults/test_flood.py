@@ -4,30 +4,19 @@ from __future__ import annotations
 
 import time
 
-import msgspec
 import pytest
 
-from telecath.core.status import FollowerStatus, decode_status
-from tests.conftest import SiteProcess
+from telecath.core.status import FollowerStatus
+from tests.conftest import SiteProcess, site_status
 from transport.session import TransportConfig, open_session
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 
-def _follower(z, session: str) -> FollowerStatus | None:
-    for reply in z.get(f"telecath/{session}/follower/status", timeout=2.0):
-        if reply.ok is not None:
-            try:
-                return decode_status(reply.ok.payload.to_bytes())
-            except msgspec.ValidationError:
-                return None
-    return None
-
-
 def _engaged(z, session: str, timeout_s: float = 15.0) -> FollowerStatus:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        status = _follower(z, session)
+        status = site_status(z, session, "follower")
         if status is not None and status.mode == "ENGAGED":
             return status
     pytest.fail("the follower never engaged")
@@ -49,7 +38,7 @@ def test_ten_8_mib_payloads_and_garbage_hold_nothing_and_every_drop_is_counted(e
         z = open_session(TransportConfig(connect=(endpoint,)))
         before = _engaged(z, session)
         time.sleep(2.0)  # the quiet spell to compare with: a measurement window, not a synchronization
-        quiet = _follower(z, session)
+        quiet = site_status(z, session, "follower")
         pub = z.declare_publisher(f"telecath/{session}/master/command")
         big, garbage = b"\x00" * (8 << 20), b"\xc1 not msgpack"
         for _ in range(10):
@@ -61,7 +50,7 @@ def test_ten_8_mib_payloads_and_garbage_hold_nothing_and_every_drop_is_counted(e
                 pub.put(garbage)
             sent += 100
             time.sleep(0.01)  # about 10,000 a second
-        after = _follower(z, session)
+        after = site_status(z, session, "follower")
         pub.undeclare()
     finally:
         if z is not None:

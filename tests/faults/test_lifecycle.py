@@ -4,24 +4,13 @@ from __future__ import annotations
 
 import time
 
-import msgspec
 import pytest
 
-from telecath.core.status import FollowerStatus, MasterStatus, MasterSummary, decode_status, load_summary
-from tests.conftest import SiteProcess
+from telecath.core.status import MasterSummary, load_summary
+from tests.conftest import SiteProcess, site_status
 from transport.session import TransportConfig, open_session
 
 pytestmark = pytest.mark.integration
-
-
-def _status(z, session: str, site: str) -> FollowerStatus | MasterStatus | None:
-    for reply in z.get(f"telecath/{session}/{site}/status", timeout=2.0):
-        if reply.ok is not None:
-            try:
-                return decode_status(reply.ok.payload.to_bytes())
-            except msgspec.ValidationError:
-                return None
-    return None
 
 
 def _wait(z, session: str, site: str, predicate, timeout_s: float, what: str):
@@ -29,7 +18,7 @@ def _wait(z, session: str, site: str, predicate, timeout_s: float, what: str):
     deadline = time.monotonic() + timeout_s
     status = None
     while time.monotonic() < deadline:
-        status = _status(z, session, site)
+        status = site_status(z, session, site)
         if status is not None and predicate(status):
             return status
     pytest.fail(f"{what} within {timeout_s:g} s; last {site} status: {status}")
@@ -54,7 +43,7 @@ def test_a_new_master_takes_over_within_2_s_after_a_kill_9_at_the_followers_posi
         started = time.monotonic()
         master = _wait(z, session, "master", lambda s: s.mode == "ENGAGED", 5.0, "the new master engaged")
         took = time.monotonic() - started
-        follower_now = _status(z, session, "follower")
+        follower_now = site_status(z, session, "follower")
         assert follower_now.mode == "ENGAGED" and follower_now.bound_session_id == master.session_id
         assert master.session_id != engaged.bound_session_id
         assert took < 2.0, f"the new master engaged {took:.2f} s after it was ready"
