@@ -1,8 +1,10 @@
 """``telecath record``: write every stream of a session to an MCAP file, read-only on the network.
 
-Progress (messages, rate, size) goes to stderr once a second; SIGINT/SIGTERM or
-``--duration`` finish the file cleanly (summary and footer). A SIGKILL loses at most the
-last ``--flush-interval`` (0.5 s) and leaves a file ``telecath replay`` reads (docs/recording.md).
+Progress (messages, rate, size, bytes fsynced, gaps) goes to stderr once a second;
+SIGINT/SIGTERM or ``--duration`` finish the file cleanly (summary and footer, then fsync).
+A SIGKILL loses at most the last ``--flush-interval`` (0.5 s) and leaves a file ``telecath
+replay`` reads; an OS crash or power loss at most the last ``--fsync-interval`` (1 s)
+rounded up to whole flush intervals (docs/recording.md, "Crash safety").
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ import time
 
 from telecath.core.errors import UserError
 from telecath.core.units import parse_duration
+
+FSYNC_NEVER = "never"
 from transport.flags import add_session_argument, session_from_args
 from transport.session import add_transport_arguments, open_session, transport_from_args
 
@@ -29,7 +33,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     parser.add_argument("--duration", metavar="SECONDS", help="stop after this long (default: until Ctrl-C/SIGTERM)")
     parser.add_argument("--flush-interval", default="0.5s", metavar="DURATION",
-                        help="close a chunk and flush the file this often: the most a crash loses (default 0.5s)")
+                        help="close a chunk and flush the file to the OS this often: the most a kill -9 of the "
+                             "recorder loses (default 0.5s)")
+    parser.add_argument("--fsync-interval", default="1s", metavar="DURATION|never",
+                        help="fsync the file at most this often, right after a flush: the most an OS crash or "
+                             "power loss loses, rounded up to whole flush intervals (0: after every flush; "
+                             "never: no fsync, e.g. on tmpfs; default 1s)")
+    parser.add_argument("--gap-threshold", default="0.5s", metavar="DURATION",
+                        help="mark a silence of the command/feedback streams longer than this as a gap in the "
+                             "file (0: no silence markers; default 0.5s)")
     parser.add_argument("--status-interval", default="1s", metavar="DURATION",
                         help="record the sites' status snapshots this often (0: never; default 1s)")
     parser.add_argument("--compression", default="zstd", choices=("zstd", "lz4", "none"),
@@ -46,6 +58,8 @@ def run(args: argparse.Namespace) -> int:
     flush_interval = parse_duration(args.flush_interval, "--flush-interval")
     if flush_interval <= 0:
         raise UserError(f"--flush-interval: must be > 0, got {args.flush_interval!r}")
+    fsync_interval = parse_fsync_interval(args.fsync_interval)
+    gap_threshold = parse_duration(args.gap_threshold, "--gap-threshold")
     status_interval = parse_duration(args.status_interval, "--status-interval")
     if not args.out.endswith(".mcap"):
         raise UserError(f"--out: expected a FILE.mcap path, got {args.out!r}")
@@ -54,7 +68,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         recorder = SessionRecorder(z, session, args.out, flush_interval_s=flush_interval,
                                    status_interval_s=status_interval, compression=args.compression,
-                                   overwrite=args.force)
+                                   overwrite=args.force, fsync_interval_s=fsync_interval,
+                                   gap_threshold_s=gap_threshold)
         with stop_on_signals() as stop:
             recorder.start()
             started = time.monotonic()
@@ -73,10 +88,22 @@ def run(args: argparse.Namespace) -> int:
     if recorder.error is not None:
         raise UserError(f"{args.out}: writing failed: {recorder.error}")
     print(f"recorded {stats['messages']} messages on {stats['channels']} channels in {elapsed:.1f} s "
-          f"to {args.out} ({stats['bytes'] / 1e6:.2f} MB, {stats['dropped']} dropped)", file=sys.stderr)
+          f"to {args.out} ({stats['bytes'] / 1e6:.2f} MB, {stats['dropped']} dropped, {stats['gaps']} gaps)",
+          file=sys.stderr)
     if args.json:
         print(json.dumps({**stats, "duration_s": round(elapsed, 3), "session": session}))
     return 0
+
+
+def parse_fsync_interval(text: str) -> float | None:
+    """Seconds from ``--fsync-interval`` (``1s``, ``200ms``, ``0``), or None for ``never``."""
+    if str(text).strip().lower() == FSYNC_NEVER:
+        return None
+    try:
+        return parse_duration(text, "--fsync-interval")
+    except UserError:
+        raise UserError(f"--fsync-interval: expected a duration like 1s or 200ms, 0 (after every flush) or "
+                        f"{FSYNC_NEVER}, got {text!r}") from None
 
 
 def require_endpoint(transport, what: str):
@@ -114,6 +141,8 @@ def _watch(recorder, stop: threading.Event, started: float, duration: float | No
         count = recorder.message_count
         rate = (count - last_count) / max(now - last_t, 1e-9)
         last_count, last_t = count, now
+        synced = "not fsynced" if recorder.fsync_interval_s is None else f"{recorder.synced_bytes} B synced"
         line = (f"{now - started:6.1f} s  {count} messages  {rate:7.0f} msg/s  {len(recorder.counts)} channels  "
-                f"{recorder.bytes_written / 1e6:.2f} MB  {recorder.dropped} dropped")
+                f"{recorder.bytes_written / 1e6:.2f} MB  {synced}  {len(recorder.gaps)} gaps  "
+                f"{recorder.dropped} dropped")
         print(f"\r{line}" if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)

@@ -1,7 +1,8 @@
 """``telecath replay FILE.mcap``: summarize a recording, re-publish it, or repair a killed one.
 
 ``--summary`` (default): per channel message count, rate, time span, first/last time and a
-decoded sample. ``--publish``: re-publish the recorded stream samples on their keys (under
+decoded sample, then the recorder's gap markers (silences of the control streams, sites'
+liveliness tokens gone and back). ``--publish``: re-publish the recorded stream samples on their keys (under
 ``--session NEW`` if given) at the recorded timing divided by ``--speed``; refuses when a
 site is alive in the target session unless ``--force`` (a replayed command could drive a
 follower). ``--repair OUT.mcap``: rewrite a truncated file (killed recorder) as a finished one.
@@ -85,6 +86,22 @@ def _print_summary(summary: dict, as_json: bool, header: str | None = None) -> N
     for topic, ch in summary["channels"].items():
         sample = json.dumps(ch["sample"]) if ch["sample"] is not None else "(not decodable)"
         console.print(f"[dim]{topic.removeprefix(prefix)}[/] {sample[:200]}", highlight=False, soft_wrap=True)
+    gaps = summary.get("gaps", [])
+    console.print(f"{len(gaps)} gap{'' if len(gaps) == 1 else 's'} marked by the recorder"
+                  + (":" if gaps else ""), highlight=False)
+    for gap in gaps:
+        console.print(f"  gap {gap['start'][11:26]} .. {gap['end'][11:26]} UTC  {gap['duration_s']:.3f} s  "
+                      f"{_gap_reason(gap)}", highlight=False, soft_wrap=True)
+
+
+def _gap_reason(gap: dict) -> str:
+    if gap.get("reason") == "liveliness":
+        return f"liveliness: the {gap.get('site', '?')} site's token was gone"
+    if gap.get("reason") == "silence":
+        streams = "/".join(gap.get("streams", ())) or "control streams"
+        dropped = " (the recorder was dropping samples)" if gap.get("recorder_dropped") else ""
+        return f"silence: nothing heard on {streams}{dropped}"
+    return str(gap.get("reason", "?"))
 
 
 def _publish(args: argparse.Namespace, speed: float) -> int:

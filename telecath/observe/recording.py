@@ -15,6 +15,20 @@ reader used here (:func:`read_recording`, built on ``mcap.stream_reader.StreamRe
 reads such a file up to its last complete record; :func:`repair` rewrites it as a
 finished file for seeking readers and other tools. See docs/recording.md.
 
+Durability (fsync policy): right after a flush, so always at a chunk boundary, the writer
+thread calls ``os.fsync`` on the file when it holds unsynced bytes and ``fsync_interval_s``
+has passed since the last fsync (0: after every flush that wrote something; None: never,
+for tmpfs experiments); also once after the header (with the directory, so the file's
+name survives) and once after the footer at :meth:`SessionRecorder.close`. A power or OS
+crash therefore loses at most the data received in the last ``fsync_interval_s`` rounded
+up to whole flush intervals (1 s with the defaults), plus the drain and the fsync itself.
+
+Gaps: the writer thread writes a marker on ``telecath/<session>/@recorder/gap`` (kind
+``gap``, JSON ``{reason, start_ns, end_ns, duration_s, ...}``, log time = its end) when the
+control streams (``command``/``feedback``) resume after more than ``gap_threshold_s`` of
+silence (``reason: "silence"``), and when a site's liveliness token reappears after it had
+disappeared (``reason: "liveliness"``). :func:`summarize` lists them under ``gaps``.
+
 Times: ``log_time`` is the recorder's receive time, ``publish_time`` the sample's Zenoh
 timestamp when it carries one (else the receive time); both ns since the UNIX epoch.
 """
@@ -23,6 +37,8 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+import math
+import os
 import threading
 import time
 from collections import deque
@@ -46,11 +62,18 @@ from transport.link import STREAM_QOS
 KIND_SAMPLE = "sample"  # a publication on a stream key
 KIND_STATUS = "status"  # a status queryable's reply (JSON)
 KIND_LIVELINESS = "liveliness"  # a liveliness token appearing or disappearing (JSON)
+KIND_GAP = "gap"  # the recorder's own marker: it heard nothing of the session for a while (JSON)
 
 RECORDING_METADATA = "telecath.observe.recording"
 PROFILE = "telecath"
 DEFAULT_FLUSH_INTERVAL_S = 0.5
+DEFAULT_FSYNC_INTERVAL_S = 1.0
 DEFAULT_STATUS_INTERVAL_S = 1.0
+DEFAULT_GAP_THRESHOLD_S = 0.5
+GAP_STREAMS = ("command", "feedback")  # the control streams whose silence is a gap
+RECORDER_SITE = "@recorder"  # the "site" chunk of the recorder's own topics (never a Zenoh key)
+GAP_REASON_SILENCE = "silence"  # nothing on the control streams for longer than the threshold
+GAP_REASON_LIVELINESS = "liveliness"  # a site's liveliness token went and came back
 _PUT = zenoh.SampleKind.PUT
 MAX_BACKLOG = 500_000  # pending samples (about 4 min at the 2.25 kHz of a 1 kHz session)
 
@@ -60,6 +83,45 @@ _LIVELINESS_SCHEMA = {
     "properties": {"key": {"type": "string"}, "alive": {"type": "boolean"}},
     "required": ["key", "alive"],
 }
+
+_GAP_SCHEMA = {
+    "title": "telecath.RecorderGap",
+    "description": "The recorder heard nothing of the session (reason silence: no command/feedback sample; "
+                   "reason liveliness: a site's token was gone) from start_ns to end_ns (ns since the UNIX epoch, "
+                   "recorder receive times).",
+    "type": "object",
+    "properties": {
+        "reason": {"type": "string", "enum": [GAP_REASON_SILENCE, GAP_REASON_LIVELINESS]},
+        "start_ns": {"type": "integer"},
+        "end_ns": {"type": "integer"},
+        "duration_s": {"type": "number"},
+        "threshold_s": {"type": "number"},
+        "streams": {"type": "array", "items": {"type": "string"}},
+        "last_topic": {"type": "string"},
+        "next_topic": {"type": "string"},
+        "site": {"type": "string"},
+        "gone": {"type": "string"},
+        "back": {"type": "string"},
+        "recorder_dropped": {"type": "boolean"},
+    },
+    "required": ["reason", "start_ns", "end_ns", "duration_s"],
+}
+
+
+def gap_topic(session: str) -> str:
+    """The MCAP topic of the recorder's gap markers in a recording of ``session``."""
+    return f"{keys.ROOT}/{session}/{RECORDER_SITE}/gap"
+
+
+def _schema_of(kind: str, stream: str) -> tuple[str, bytes] | None:
+    """(schema name, JSON-schema bytes) of a channel of this kind and stream, else None."""
+    if kind == KIND_SAMPLE:
+        return stream_schema(stream)
+    if kind == KIND_LIVELINESS:
+        return "telecath.Liveliness", json.dumps(_LIVELINESS_SCHEMA).encode()
+    if kind == KIND_GAP:
+        return "telecath.RecorderGap", json.dumps(_GAP_SCHEMA).encode()
+    return None  # status: self-describing JSON
 
 
 def ntp64_to_unix_ns(timestamp) -> int | None:
@@ -109,18 +171,30 @@ class SessionRecorder:
     Use as a context manager (``with SessionRecorder(z, "lab1", "run.mcap") as rec: ...``)
     or call :meth:`start` and :meth:`close`. ``flush_interval_s``: how often (s) the chunk in
     progress is closed and handed to the OS, the most a SIGKILL can lose (plus the drain).
-    ``status_interval_s``: how often (s) the sites' status queryables are queried and their
-    replies recorded (0: never).
+    ``fsync_interval_s``: the least time (s) between two ``os.fsync`` of the file, each right
+    after a flush (0: after every flush that wrote something; None: never); the file is also
+    synced after its header and at :meth:`close`. ``status_interval_s``: how often (s) the
+    sites' status queryables are queried and their replies recorded (0: never).
+    ``gap_threshold_s``: a silence of the control streams longer than this is marked as a gap
+    (0: no silence markers; liveliness gaps are always marked). ``clock``: the monotonic clock
+    that schedules flushes and fsyncs (tests pass a fake one).
     """
 
     def __init__(self, zenoh_session, session_name: str, path: str | Path,
                  flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
                  status_interval_s: float = DEFAULT_STATUS_INTERVAL_S,
-                 compression: str = "zstd", overwrite: bool = True):
+                 compression: str = "zstd", overwrite: bool = True,
+                 fsync_interval_s: float | None = DEFAULT_FSYNC_INTERVAL_S,
+                 gap_threshold_s: float = DEFAULT_GAP_THRESHOLD_S,
+                 clock: Callable[[], float] = time.monotonic):
         if not flush_interval_s > 0:
             raise UserError(f"flush interval must be > 0 s, got {flush_interval_s!r}")
         if status_interval_s < 0:
             raise UserError(f"status interval must be >= 0 s, got {status_interval_s!r}")
+        if fsync_interval_s is not None and not (math.isfinite(fsync_interval_s) and fsync_interval_s >= 0):
+            raise UserError(f"fsync interval must be >= 0 s (or None: never), got {fsync_interval_s!r}")
+        if not (math.isfinite(gap_threshold_s) and gap_threshold_s >= 0):
+            raise UserError(f"gap threshold must be >= 0 s, got {gap_threshold_s!r}")
         self.zenoh = zenoh_session
         self.session_name = keys.check_session_name(session_name)
         self.path = Path(path)
@@ -129,7 +203,12 @@ class SessionRecorder:
         if not self.path.parent.is_dir():
             raise UserError(f"{self.path}: directory {self.path.parent} does not exist")
         self.flush_interval_s = float(flush_interval_s)
+        self.fsync_interval_s = None if fsync_interval_s is None else float(fsync_interval_s)
         self.status_interval_s = float(status_interval_s)
+        self.gap_threshold_s = float(gap_threshold_s)
+        self._clock = clock
+        self._last_fsync_at = 0.0  # clock() at the last fsync (set by start)
+        self._last_flush_at = 0.0  # clock() at the last flush (set by start)
         self._compression = compression
         self._pending: deque = deque()
         self._wake = threading.Event()
@@ -149,6 +228,16 @@ class SessionRecorder:
         self.error: BaseException | None = None  # what stopped the writer thread, if anything
         self.started_ns: int | None = None
         self.bytes_written = 0
+        self.flushes = 0  # periodic or requested flushes done by the writer thread
+        self.fsyncs = 0  # os.fsync calls on the file
+        self.synced_bytes = 0  # the file's size at its last fsync: what survives a power loss
+        self.last_fsync_ns: int | None = None  # wall time of the last fsync
+        self.gaps: list[dict] = []  # the gap markers written so far
+        # Gap detection state, touched by the writer thread only.
+        self._control_keys: set[str] = set()
+        self._last_control: tuple[int, str, int] | None = None  # (receive ns, topic, self.dropped then)
+        self._alive: dict[str, set[str]] = {}  # site -> its liveliness keys present
+        self._gone: dict[str, tuple[int, str]] = {}  # site -> (ns its last token went, that key)
 
     # -- lifecycle
 
@@ -172,9 +261,19 @@ class SessionRecorder:
             "started_unix_ns": str(self.started_ns),
             "zid": str(self.zenoh.zid()),
             "flush_interval_s": repr(self.flush_interval_s),
+            "fsync_interval_s": "never" if self.fsync_interval_s is None else repr(self.fsync_interval_s),
+            "gap_threshold_s": repr(self.gap_threshold_s),
             "protocol_version": str(PROTOCOL_VERSION),
         })
         self._writer.flush()
+        try:
+            self._fsync()  # the header and metadata, and (below) the file's directory entry
+            if self.fsync_interval_s is not None:
+                _fsync_directory(self.path.parent)
+        except OSError as exc:
+            self._file.close()
+            raise UserError(f"{self.path}: cannot sync: {exc.strerror}") from None
+        self._last_fsync_at = self._last_flush_at = self._clock()
         writer_thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
         writer_thread.start()
         self._threads.append(writer_thread)
@@ -193,7 +292,7 @@ class SessionRecorder:
         return self
 
     def close(self, timeout_s: float = 10.0) -> None:
-        """Stop subscribing, write what is pending, finish the file (summary and footer)."""
+        """Stop subscribing, write what is pending, finish the file (summary and footer), fsync it."""
         for closable in self._closables:
             try:
                 closable.undeclare()
@@ -207,7 +306,9 @@ class SessionRecorder:
         self._threads.clear()
 
     def flush(self, timeout_s: float = 5.0) -> bool:
-        """Write everything received so far to the file; True once done (within ``timeout_s``)."""
+        """Write everything received so far to the file (a chunk boundary, handed to the OS, and
+        fsynced if ``fsync_interval_s`` has passed since the last fsync); True once done (within
+        ``timeout_s``)."""
         with self._cv:
             self._flush_requested += 1
             target = self._flush_requested
@@ -220,7 +321,8 @@ class SessionRecorder:
 
     def stats(self) -> dict:
         return {"path": str(self.path), "messages": self.message_count, "channels": len(self.counts),
-                "dropped": self.dropped, "bytes": self.bytes_written, "per_channel": dict(self.counts)}
+                "dropped": self.dropped, "bytes": self.bytes_written, "synced_bytes": self.synced_bytes,
+                "fsyncs": self.fsyncs, "gaps": len(self.gaps), "per_channel": dict(self.counts)}
 
     # -- Zenoh callbacks: only append
 
@@ -259,8 +361,24 @@ class SessionRecorder:
 
     # -- writer thread
 
+    def _fsync(self) -> None:
+        """``os.fsync`` the file if the policy allows it at all and it holds unsynced bytes.
+
+        Called only right after ``Writer.flush()`` (or ``finish()``), so what is synced ends at
+        a record boundary and reads as a complete MCAP prefix.
+        """
+        if self.fsync_interval_s is None:
+            return
+        size = self._file.tell()
+        if size <= self.synced_bytes:
+            return
+        os.fsync(self._file.fileno())
+        self.synced_bytes = size
+        self.fsyncs += 1
+        self.last_fsync_ns = time.time_ns()
+
     def _write_loop(self) -> None:
-        last_flush = time.monotonic()
+        last_flush = self._last_flush_at
         tick = min(0.05, self.flush_interval_s / 4)
         try:
             while True:
@@ -270,18 +388,26 @@ class SessionRecorder:
                 with self._cv:
                     requested = self._flush_requested
                 self._drain()
-                now = time.monotonic()
+                now = self._clock()
                 if stopping:
                     break
                 if requested > self._flush_done or now - last_flush >= self.flush_interval_s:
                     self._writer.flush()
                     self.bytes_written = self._file.tell()
                     last_flush = now
+                    self.flushes += 1
+                    if (self.fsync_interval_s is not None
+                            and now - self._last_fsync_at >= self.fsync_interval_s
+                            and self.bytes_written > self.synced_bytes):
+                        self._fsync()
+                        self._last_fsync_at = now
                     with self._cv:
                         self._flush_done = requested
                         self._cv.notify_all()
             self._writer.finish()
+            self._file.flush()
             self.bytes_written = self._file.tell()
+            self._fsync()
         except BaseException as exc:  # disk full, file closed...: keep it for the caller
             self.error = exc
         finally:
@@ -295,28 +421,79 @@ class SessionRecorder:
 
     def _drain(self) -> None:
         pending = self._pending
+        control_keys = self._control_keys
         while pending:
             kind, key, payload, log_ns, publish_ns, encoding = pending.popleft()
             channel_id = self._channels.get(key)
             if channel_id is None:
                 channel_id = self._register_channel(kind, key, encoding)
-            sequence = self._sequence[channel_id] = self._sequence[channel_id] + 1
-            self._writer.add_message(channel_id, log_time=log_ns, data=payload,
-                                     publish_time=publish_ns if publish_ns is not None else log_ns,
-                                     sequence=sequence & 0xFFFFFFFF)
-            self.counts[key] += 1
+            if key in control_keys:
+                self._heard_control(key, log_ns)
+            elif kind == KIND_LIVELINESS:
+                self._heard_liveliness(key, payload, log_ns)
+            self._add(channel_id, key, payload, log_ns, publish_ns)
+
+    def _add(self, channel_id: int, key: str, payload: bytes, log_ns: int, publish_ns: int | None) -> None:
+        sequence = self._sequence[channel_id] = self._sequence[channel_id] + 1
+        self._writer.add_message(channel_id, log_time=log_ns, data=payload,
+                                 publish_time=publish_ns if publish_ns is not None else log_ns,
+                                 sequence=sequence & 0xFFFFFFFF)
+        self.counts[key] += 1
+
+    # -- gap markers (writer thread)
+
+    def _heard_control(self, key: str, log_ns: int) -> None:
+        last = self._last_control
+        if last is not None:
+            last_ns, last_key, dropped_then = last
+            if self.gap_threshold_s > 0 and log_ns - last_ns > self.gap_threshold_s * 1e9:
+                marker = {"reason": GAP_REASON_SILENCE, "start_ns": last_ns, "end_ns": log_ns,
+                          "duration_s": round((log_ns - last_ns) / 1e9, 6), "threshold_s": self.gap_threshold_s,
+                          "streams": list(GAP_STREAMS), "last_topic": last_key, "next_topic": key}
+                if self.dropped > dropped_then:  # the recorder itself dropped samples meanwhile
+                    marker["recorder_dropped"] = True
+                self._write_gap(marker)
+            elif log_ns < last_ns:  # callbacks on several threads: keep the latest receive time
+                return
+        self._last_control = (log_ns, key, self.dropped)
+
+    def _heard_liveliness(self, key: str, payload: bytes, log_ns: int) -> None:
+        site = TopicInfo.of(key).site
+        try:
+            alive = bool(json.loads(payload)["alive"])
+        except (ValueError, KeyError, TypeError):
+            return
+        present = self._alive.setdefault(site, set())
+        if alive:
+            present.add(key)
+            gone = self._gone.pop(site, None)
+            if gone is not None:
+                gone_ns, gone_key = gone
+                self._write_gap({"reason": GAP_REASON_LIVELINESS, "start_ns": gone_ns, "end_ns": log_ns,
+                                 "duration_s": round((log_ns - gone_ns) / 1e9, 6), "site": site,
+                                 "gone": gone_key, "back": key})
+        elif key in present:
+            present.discard(key)
+            if not present:
+                self._gone[site] = (log_ns, key)
+
+    def _write_gap(self, marker: dict) -> None:
+        topic = gap_topic(self.session_name)
+        channel_id = self._channels.get(topic)
+        if channel_id is None:
+            channel_id = self._register_channel(KIND_GAP, topic, "")
+        self._add(channel_id, topic, json.dumps(marker).encode(), marker["end_ns"], marker["end_ns"])
+        self.gaps.append(marker)
 
     def _register_channel(self, kind: str, key: str, zenoh_encoding: str) -> int:
         info = TopicInfo.of(key)
         schema_id = 0
+        schema = _schema_of(kind, info.stream)
         if kind == KIND_SAMPLE:
-            schema = stream_schema(info.stream)
             message_encoding = "msgpack" if schema is not None else (zenoh_encoding or "zenoh/bytes")
-        elif kind == KIND_LIVELINESS:
-            schema = ("telecath.Liveliness", json.dumps(_LIVELINESS_SCHEMA).encode())
-            message_encoding = "json"
+            if info.session == self.session_name and info.stream in GAP_STREAMS and len(key.split("/")) == 4:
+                self._control_keys.add(key)
         else:
-            schema = None  # status: self-describing JSON
             message_encoding = "json"
         if schema is not None:
             name, data = schema
@@ -332,12 +509,26 @@ class SessionRecorder:
         return channel_id
 
 
+def _fsync_directory(directory: Path) -> None:
+    """fsync a directory, so that a file just created in it keeps its name after a crash (POSIX)."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return  # not openable as a file (e.g. Windows): nothing to sync
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass  # some file systems cannot sync a directory
+    finally:
+        os.close(fd)
+
+
 # ----------------------------------------------------------------------------- reading
 
 @dataclass(frozen=True)
 class RecordedMessage:
     topic: str  # the key expression it was received on
-    kind: str  # KIND_SAMPLE | KIND_STATUS | KIND_LIVELINESS
+    kind: str  # KIND_SAMPLE | KIND_STATUS | KIND_LIVELINESS | KIND_GAP
     stream: str
     message_encoding: str
     log_time_ns: int
@@ -353,7 +544,9 @@ class RecordingInfo:
     profile: str = ""
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     complete: bool = False  # the footer was reached: the recorder finished cleanly
-    truncated: bool = False  # the file ends inside a record (a killed recorder)
+    truncated: bool = False  # the file ends without its footer (a killed recorder, a power cut)
+    valid_bytes: int = 0  # the file's bytes read as complete records (its size when it ends at one)
+    size_bytes: int = 0  # the file's size
 
 
 class Recording:
@@ -373,10 +566,14 @@ class Recording:
     def __iter__(self) -> Iterator[RecordedMessage]:
         channels: dict[int, Channel] = {}
         with open(self.path, "rb") as f:
-            records = StreamReader(_ExactReads(f), validate_crcs=True).records
+            self.info.size_bytes = os.fstat(f.fileno()).st_size
+            reads = _ExactReads(f)
+            records = StreamReader(reads, validate_crcs=True).records
             footer_seen = False
             try:
                 for record in records:
+                    # A record (all of a chunk's, for its messages) is yielded once read whole.
+                    self.info.valid_bytes = reads.offset
                     if isinstance(record, Message):
                         channel = channels.get(record.channel_id)
                         if channel is None:
@@ -396,6 +593,7 @@ class Recording:
                         footer_seen = True
                 # Complete only if the closing magic after the footer was read too.
                 self.info.complete = footer_seen
+                self.info.valid_bytes = reads.offset
             except EndOfFile:
                 self.info.truncated = True
             except UserError:
@@ -417,11 +615,13 @@ class _ExactReads:
 
     def __init__(self, f):
         self._f = f
+        self.offset = 0  # bytes returned so far
 
     def read(self, n: int = -1) -> bytes:
         data = self._f.read(n)
         if n is not None and 0 <= n != len(data):
             raise EndOfFile()
+        self.offset += len(data)
         return data
 
 
@@ -445,11 +645,18 @@ def decode_payload(message: RecordedMessage):
 
 
 def summarize(path: str | Path) -> dict:
-    """Per channel: count, first/last log time (ns and ISO UTC), span (s), rate (Hz), a decoded sample."""
+    """Per channel: count, first/last log time (ns and ISO UTC), span (s), rate (Hz), a decoded sample;
+    ``gaps``: the recorder's gap markers, decoded, with ISO ``start``/``end``, in file order."""
     recording = read_recording(path)
     channels: dict[str, dict] = {}
+    gaps: list[dict] = []
     first = last = None
     for message in recording:
+        if message.kind == KIND_GAP:
+            gap = decode_payload(message)
+            if isinstance(gap, dict) and isinstance(gap.get("start_ns"), int) and isinstance(gap.get("end_ns"), int):
+                gaps.append({**gap, "topic": message.topic, "start": _iso(gap["start_ns"]),
+                             "end": _iso(gap["end_ns"])})
         ch = channels.get(message.topic)
         if ch is None:
             ch = channels[message.topic] = {"kind": message.kind, "stream": message.stream,
@@ -470,6 +677,8 @@ def summarize(path: str | Path) -> dict:
         "path": str(recording.path),
         "complete": info.complete,
         "truncated": info.truncated,
+        "size_bytes": info.size_bytes,
+        "valid_bytes": info.valid_bytes,
         "library": info.library,
         "recording": info.metadata.get(RECORDING_METADATA, {}),
         "messages": sum(ch["count"] for ch in channels.values()),
@@ -477,6 +686,7 @@ def summarize(path: str | Path) -> dict:
         "last": _iso(last) if last is not None else None,
         "span_s": round((last - first) / 1e9, 6) if first is not None else 0.0,
         "channels": dict(sorted(channels.items())),
+        "gaps": gaps,
     }
 
 
@@ -505,9 +715,7 @@ def repair(src: str | Path, dst: str | Path) -> dict:
             channel_id = channels.get(message.topic)
             if channel_id is None:
                 schema_id = 0
-                schema = stream_schema(message.stream) if message.kind == KIND_SAMPLE else None
-                if message.kind == KIND_LIVELINESS:
-                    schema = ("telecath.Liveliness", json.dumps(_LIVELINESS_SCHEMA).encode())
+                schema = _schema_of(message.kind, message.stream)
                 if schema is not None and message.message_encoding in ("msgpack", "json"):
                     schema_id = schemas.get(schema[0]) or writer.register_schema(schema[0], "jsonschema", schema[1])
                     schemas[schema[0]] = schema_id
@@ -601,5 +809,5 @@ def publish_recording(zenoh_session, path: str | Path, target_session: str | Non
 __all__ = [
     "SessionRecorder", "Recording", "RecordedMessage", "RecordingInfo", "read_recording", "summarize",
     "decode_payload", "repair", "publish_recording", "live_sites", "retarget_key", "stream_schema",
-    "KIND_SAMPLE", "KIND_STATUS", "KIND_LIVELINESS",
+    "KIND_SAMPLE", "KIND_STATUS", "KIND_LIVELINESS", "KIND_GAP", "gap_topic",
 ]

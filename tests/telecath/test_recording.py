@@ -4,6 +4,7 @@ on an explicit loopback endpoint (tests/conftest.py ``zenoh_pair``)."""
 from __future__ import annotations
 
 import json
+import os
 import threading
 import time
 from pathlib import Path
@@ -28,11 +29,14 @@ from telecath.core.messages import (
     Transition,
     encode,
 )
+from telecath.cli.record import parse_fsync_interval
 from telecath.observe.recording import (
+    KIND_GAP,
     KIND_LIVELINESS,
     KIND_SAMPLE,
     KIND_STATUS,
     SessionRecorder,
+    gap_topic,
     publish_recording,
     read_recording,
     repair,
@@ -379,3 +383,245 @@ def test_a_file_missing_only_its_closing_magic_is_not_complete(recorded, tmp_pat
     whole = read_recording(path)
     list(whole)
     assert whole.info.complete
+
+
+# ----------------------------------------------------------------------------- durability: fsync
+
+class FakeClock:
+    """A monotonic clock that moves only when told to (it schedules the recorder's flushes and fsyncs)."""
+
+    def __init__(self, t: float = 1000.0):
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+    def advance(self, dt: float) -> None:
+        self.t += dt
+
+
+class FsyncSpy:
+    """Stands in for ``os.fsync``: keeps the size of ``path`` at each fsync of it, counts the others."""
+
+    def __init__(self, path: Path, real=os.fsync):
+        self.path = path
+        self.sizes: list[int] = []  # file size at each fsync of the recording
+        self.snapshots: list[bytes] = []  # the file's bytes at each of them (what a power loss then keeps)
+        self.other = 0  # fsyncs of anything else (the directory)
+        self._real = real
+
+    def __call__(self, fd: int) -> None:
+        st = os.fstat(fd)
+        if self.path.exists() and os.path.samestat(st, os.stat(self.path)):
+            self.sizes.append(st.st_size)
+            self.snapshots.append(self.path.read_bytes()[:st.st_size])
+        else:
+            self.other += 1
+        self._real(fd)
+
+
+def matched_publisher(session, key: str, timeout: float = 10.0):
+    """A publisher on ``key`` once a subscriber (the recorder's) matches it, so a single put is delivered."""
+    pub = session.declare_publisher(key)
+    wait_until(lambda: pub.matching_status.matching, timeout=timeout, what=f"a subscriber on {key}")
+    return pub
+
+
+def test_fsync_follows_the_interval_right_after_a_flush_and_at_close(zenoh_pair, tmp_path, monkeypatch):
+    """fsync_interval 3, flush_interval 1 (fake clock): an fsync at start, every third flush that wrote
+    something, none when nothing is new, one after the footer; each synced size reads whole."""
+    a, b = zenoh_pair
+    path = tmp_path / "sync.mcap"
+    spy = FsyncSpy(path)
+    monkeypatch.setattr(os, "fsync", spy)
+    clock = FakeClock()
+    key = f"telecath/{SESSION}/master/heartbeat"
+    rec = SessionRecorder(a, SESSION, path, flush_interval_s=1.0, fsync_interval_s=3.0, status_interval_s=0,
+                          clock=clock).start()
+    try:
+        assert len(spy.sizes) == 1 and spy.other == 1  # the header, and the directory's entry of the file
+        pub = matched_publisher(b, key)
+        synced_counts = []  # heartbeats in the file at each fsync after the first
+        for step in range(1, 10):
+            if step <= 6:  # steps 7-9 publish nothing: no fsync though the interval has passed
+                pub.put(encode(Heartbeat(site="master", session_id="x", seq=step, t_send=float(step))))
+                wait_until(lambda: rec.counts.get(key, 0) == step, what=f"heartbeat {step} drained")
+            fsyncs_before = len(spy.sizes)
+            clock.advance(1.0)
+            wait_until(lambda: rec.flushes == step, what=f"flush {step}")
+            if len(spy.sizes) > fsyncs_before:
+                synced_counts.append(rec.counts[key])
+            assert rec.fsyncs == len(spy.sizes)
+        assert synced_counts == [3, 6]  # at t = 3 and t = 6 s
+    finally:
+        rec.close()
+    assert len(spy.sizes) == 4 and rec.fsyncs == 4  # + the finished file
+    assert spy.sizes[-1] == path.stat().st_size == rec.synced_bytes
+    assert spy.sizes == sorted(spy.sizes)
+    # What each fsync made durable (a power loss right after it) reads whole: it ends at a record boundary
+    # and holds every message drained before the flush it followed.
+    cut = tmp_path / "power-cut.mcap"
+    for size, snapshot, expected in zip(spy.sizes[1:3], spy.snapshots[1:3], synced_counts):
+        cut.write_bytes(snapshot[:size])
+        recording = read_recording(cut)
+        seqs = [msgspec.msgpack.decode(m.data)["seq"] for m in recording if m.topic == key]
+        assert seqs == list(range(1, expected + 1))
+        assert recording.info.valid_bytes == size and not recording.info.complete
+        # A power cut may also leave a tail of zeros after the synced bytes: they read as nothing.
+        cut.write_bytes(snapshot[:size] + b"\0" * 4096)
+        assert [msgspec.msgpack.decode(m.data)["seq"] for m in read_recording(cut) if m.topic == key] == seqs
+    finished = read_recording(path)
+    assert len([m for m in finished if m.topic == key]) == 6 and finished.info.complete
+    assert finished.info.valid_bytes == finished.info.size_bytes == path.stat().st_size
+    assert finished.info.metadata["telecath.observe.recording"]["fsync_interval_s"] == "3.0"
+
+
+def test_fsync_interval_zero_syncs_every_flush_that_wrote_something(zenoh_pair, tmp_path, monkeypatch):
+    a, b = zenoh_pair
+    path = tmp_path / "every.mcap"
+    spy = FsyncSpy(path)
+    monkeypatch.setattr(os, "fsync", spy)
+    key = f"telecath/{SESSION}/master/heartbeat"
+    with SessionRecorder(a, SESSION, path, flush_interval_s=60.0, fsync_interval_s=0, status_interval_s=0) as rec:
+        pub = matched_publisher(b, key)
+        for seq in (1, 2):
+            pub.put(encode(Heartbeat(site="master", session_id="x", seq=seq, t_send=0.0)))
+            wait_until(lambda: rec.counts.get(key, 0) == seq, what="heartbeat drained")
+            assert rec.flush()
+            assert len(spy.sizes) == 1 + seq and spy.sizes[-1] == rec.bytes_written
+        assert rec.flush()  # nothing new: no fsync
+        assert len(spy.sizes) == 3
+    assert len(spy.sizes) == 4 and spy.sizes[-1] == path.stat().st_size
+
+
+def test_fsync_never_makes_no_fsync_call(zenoh_pair, tmp_path, monkeypatch):
+    a, b = zenoh_pair
+    path = tmp_path / "tmpfs.mcap"
+    spy = FsyncSpy(path)
+    monkeypatch.setattr(os, "fsync", spy)
+    key = f"telecath/{SESSION}/master/heartbeat"
+    with SessionRecorder(a, SESSION, path, flush_interval_s=0.05, fsync_interval_s=None, status_interval_s=0) as rec:
+        matched_publisher(b, key).put(encode(Heartbeat(site="master", session_id="x", seq=1, t_send=0.0)))
+        wait_until(lambda: rec.counts.get(key, 0) == 1, what="heartbeat drained")
+        assert rec.flush()
+    assert spy.sizes == [] and spy.other == 0 and rec.fsyncs == 0 and rec.synced_bytes == 0
+    recording = read_recording(path)
+    assert len(list(recording)) == 1 and recording.info.metadata["telecath.observe.recording"][
+        "fsync_interval_s"] == "never"
+
+
+def test_bad_fsync_intervals_and_gap_thresholds_are_refused(zenoh_pair, tmp_path, capsys, endpoint):
+    a, _ = zenoh_pair
+    for bad in (-1.0, float("inf"), float("nan")):
+        with pytest.raises(UserError, match="fsync interval"):
+            SessionRecorder(a, SESSION, tmp_path / "x.mcap", fsync_interval_s=bad)
+        with pytest.raises(UserError, match="gap threshold"):
+            SessionRecorder(a, SESSION, tmp_path / "x.mcap", gap_threshold_s=bad)
+    assert parse_fsync_interval("never") is None and parse_fsync_interval(" NEVER ") is None
+    assert parse_fsync_interval("0") == 0.0 and parse_fsync_interval("250ms") == 0.25
+    assert parse_fsync_interval("2s") == 2.0
+    for bad in ("soon", "-1s", "1e999", ""):
+        err = _error(capsys, "record", "--out", str(tmp_path / "a.mcap"), "--listen", endpoint,
+                     f"--fsync-interval={bad}")
+        assert "--fsync-interval" in err and "never" in err
+    assert "--gap-threshold" in _error(capsys, "record", "--out", str(tmp_path / "a.mcap"), "--listen", endpoint,
+                                       "--gap-threshold=-1")
+    assert not (tmp_path / "a.mcap").exists()
+
+
+# ----------------------------------------------------------------------------- gap markers
+
+def control_messages(first: int, n: int) -> list[tuple[str, bytes]]:
+    """``n`` command + feedback pairs from seq ``first`` (only these control streams count for gaps)."""
+    return [(k, p) for k, p in sample_messages(first + n - 1)[6 * (first - 1):]
+            if k.endswith(("/master/command", "/follower/feedback"))]
+
+
+def test_a_silence_of_the_control_streams_is_marked_with_its_bounds(zenoh_pair, tmp_path, capsys):
+    a, b = zenoh_pair
+    path = tmp_path / "gap.mcap"
+    command_key, feedback_key = f"telecath/{SESSION}/master/command", f"telecath/{SESSION}/follower/feedback"
+    heartbeat_key = f"telecath/{SESSION}/master/heartbeat"
+    with SessionRecorder(a, SESSION, path, status_interval_s=0, gap_threshold_s=0.5) as rec:
+        pubs = {key: matched_publisher(b, key) for key in (command_key, feedback_key, heartbeat_key)}
+
+        def burst(first: int, n: int) -> None:
+            for key, payload in control_messages(first, n):
+                pubs[key].put(payload)
+            wait_until(lambda: rec.counts.get(command_key, 0) == first + n - 1
+                       and rec.counts.get(feedback_key, 0) == first + n - 1, what="the burst drained")
+
+        burst(1, 20)
+        time.sleep(0.1)  # a pause under the threshold: no marker
+        burst(21, 20)
+        # The silence under test: ~1 s with nothing on command/feedback (a heartbeat does not end it).
+        pubs[heartbeat_key].put(encode(Heartbeat(site="master", session_id="x", seq=1, t_send=0.0)))
+        time.sleep(1.0)
+        burst(41, 20)
+        assert len(rec.gaps) == 1 and rec.stats()["gaps"] == 1
+    messages = list(read_recording(path))
+    control = [m for m in messages if m.topic in (command_key, feedback_key)]
+    # The gap lies between the 80th and the 81st control message received (index 79 and 80).
+    before, after = control[79], control[80]
+    assert msgspec.msgpack.decode(before.data)["seq"] == 40 and msgspec.msgpack.decode(after.data)["seq"] == 41
+    markers = [m for m in messages if m.kind == KIND_GAP]
+    assert [m.topic for m in markers] == [gap_topic(SESSION)] == [f"telecath/{SESSION}/@recorder/gap"]
+    gap = json.loads(markers[0].data)
+    assert gap["reason"] == "silence" and gap["streams"] == ["command", "feedback"]
+    assert (gap["start_ns"], gap["end_ns"]) == (before.log_time_ns, after.log_time_ns)
+    assert gap["duration_s"] == pytest.approx((after.log_time_ns - before.log_time_ns) / 1e9, abs=1e-6)
+    assert gap["duration_s"] >= 1.0
+    assert {gap["last_topic"], gap["next_topic"]} <= {command_key, feedback_key}
+    assert markers[0].log_time_ns == gap["end_ns"]
+    # A marker sits in file order just before the sample that ended the gap.
+    index = messages.index(markers[0])
+    assert messages[index + 1] == after
+    # summarize (telecath replay FILE) lists it; the seeking reader sees the marker's schema.
+    summary = summarize(path)
+    assert len(summary["gaps"]) == 1
+    listed = summary["gaps"][0]
+    assert (listed["reason"], listed["start_ns"], listed["end_ns"]) == ("silence", before.log_time_ns,
+                                                                        after.log_time_ns)
+    assert listed["start"] < listed["end"] and listed["topic"] == gap_topic(SESSION)
+    assert summary["channels"][gap_topic(SESSION)]["kind"] == KIND_GAP
+    with open(path, "rb") as f:
+        s = make_reader(f).get_summary()
+        channel = next(c for c in s.channels.values() if c.topic == gap_topic(SESSION))
+        assert s.schemas[channel.schema_id].name == "telecath.RecorderGap"
+    assert main(["replay", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "1 gap marked by the recorder" in out and "silence: nothing heard on command/feedback" in out
+    # A repaired copy keeps the marker (and its schema).
+    assert repair(path, tmp_path / "repaired.mcap")["gaps"] == summary["gaps"]
+
+
+def test_a_site_token_gone_and_back_is_marked(zenoh_pair, tmp_path):
+    a, b = zenoh_pair
+    path = tmp_path / "alive.mcap"
+    first, second = f"telecath/{SESSION}/follower/alive/{'1' * 16}", f"telecath/{SESSION}/follower/alive/{'2' * 16}"
+    with SessionRecorder(a, SESSION, path, status_interval_s=0) as rec:
+        token = b.liveliness().declare_token(first)
+        wait_until(lambda: rec.counts.get(first, 0) == 1, what="the token")
+        token.undeclare()
+        wait_until(lambda: rec.counts.get(first, 0) == 2, what="the token gone")
+        token = b.liveliness().declare_token(second)  # the site restarted: a new token
+        wait_until(lambda: rec.counts.get(second, 0) == 1, what="the new token")
+        wait_until(lambda: len(rec.gaps) == 1, what="a gap marker")
+        token.undeclare()  # gone at the end and not back: no marker
+        wait_until(lambda: rec.counts.get(second, 0) == 2, what="the new token gone")
+    messages = list(read_recording(path))
+    gone = [m for m in messages if m.topic == first][1]
+    back = [m for m in messages if m.topic == second][0]
+    assert json.loads(gone.data)["alive"] is False and json.loads(back.data)["alive"] is True
+    gaps = summarize(path)["gaps"]
+    assert len(gaps) == 1
+    gap = gaps[0]
+    assert (gap["reason"], gap["site"], gap["gone"], gap["back"]) == ("liveliness", "follower", first, second)
+    assert (gap["start_ns"], gap["end_ns"]) == (gone.log_time_ns, back.log_time_ns)
+    assert gap["duration_s"] == pytest.approx((back.log_time_ns - gone.log_time_ns) / 1e9, abs=1e-6)
+
+
+def test_no_gap_marker_without_a_silence(recorded):
+    summary = summarize(recorded.path)
+    assert summary["gaps"] == []
+    assert not any(m.kind == KIND_GAP for m in read_recording(recorded.path))
