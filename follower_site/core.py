@@ -171,6 +171,8 @@ class FollowerCore:
             if self.mode == Mode.FAULT:
                 self.gate.drop("fault")
                 continue
+            if self.mode in FOLLOWING and self.gate.watchdog_expired(t_recv):
+                self.machine.go(now, Mode.HOLD, "watchdog")  # it expired before this command arrived
             verdict = self.gate.check(cmd, t_recv, measured, self.mode, lambda sid: self.master_alive(sid, now))
             if isinstance(verdict, Verdict):
                 accepted.append((cmd, t_recv))

@@ -122,6 +122,7 @@ class MasterCore:
         self._pedal_was = False
         self.dropped: Counter[str] = Counter()  # feedback the core would not use, by reason
         self.alarms: list[str] = []  # latched: what the operator must know (foreign_commands)
+        self._follower_present: bool | None = None  # its liveliness token, as last reported (None: unknown)
 
     @property
     def mode(self) -> MasterMode:
@@ -151,6 +152,8 @@ class MasterCore:
         if reading.pedal and not self._pedal_was and self.mode == MasterMode.FOLLOWER_HOLD:
             self._repressed = True
         self._pedal_was = reading.pedal
+        if inbox.presence:
+            self._follower_present = inbox.presence[-1]
         self._transitions(now, reading, inbox.rtt_s or 0.0, any(not alive for alive in inbox.presence))
         velocity = port_velocity = Joints.ZERO
         if self.sending:
@@ -187,7 +190,8 @@ class MasterCore:
         age = self.feedback_age(now)
         fresh = age is not None and age <= cfg.feedback_timeout_s
         if mode == MasterMode.FOLLOWER_LOST:
-            if fresh and not follower_gone:
+            heard_since = self.feedback is not None and self.feedback[1] > self.machine.since
+            if fresh and heard_since and self._follower_present is not False:
                 go(now, MasterMode.FOLLOWER_HOLD, "follower_back")
             return
         if mode != MasterMode.IDLE and (follower_gone or (age is not None and age > cfg.lost_after_s)):

@@ -373,3 +373,11 @@ def test_only_the_bound_masters_heartbeats_count():
     assert d.core.heartbeat_counts("anyone")  # unbound: the next master's round trip is useful
     d.at(0.0, cmd(1, 0.0))
     assert d.core.heartbeat_counts("s1") and not d.core.heartbeat_counts("intruder")
+
+
+def test_a_command_that_arrives_after_the_watchdog_expired_finds_the_follower_in_hold():
+    """A follower process frozen 150 ms woke, took the fresh command first and never HOLD-ed."""
+    d = engaged(watchdog_s=0.1)
+    out = d.at(0.15, cmd(2, 0.15, setpoint=Joints(0.5, 0, 0)))  # the first tick after the freeze
+    assert d.mode == Mode.HOLD and d.core.hold_reason == "watchdog" and out.device.servo is None
+    assert d.core.gate.drops["needs_reengage"] == 1

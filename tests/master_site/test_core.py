@@ -275,3 +275,16 @@ def test_only_heartbeats_of_a_follower_bound_to_us_or_unbound_count():
     d = Driver()
     assert d.core.heartbeat_counts(SID) and d.core.heartbeat_counts("")
     assert not d.core.heartbeat_counts("another-master")
+
+
+def test_a_vanished_follower_stays_lost_until_it_is_heard_again():
+    """The dead follower's last feedback, still 'fresh', once flipped LOST to FOLLOWER_HOLD a tick later."""
+    d = Driver()
+    d.engaged()
+    d.at(0.002, d.feedback(), presence=[False])
+    assert d.mode == MasterMode.FOLLOWER_LOST
+    d.at(0.003)
+    d.at(0.05)
+    assert d.mode == MasterMode.FOLLOWER_LOST
+    d.at(0.06, d.feedback(mode=Mode.IDLE, epoch=0, session="", follower_id="f2"), presence=[True])
+    assert d.mode == MasterMode.FOLLOWER_HOLD and d.events[-1].reason == "follower_back"
