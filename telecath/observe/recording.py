@@ -395,12 +395,12 @@ class SessionRecorder:
                     self._writer.flush()
                     self.bytes_written = self._file.tell()
                     last_flush = now
-                    self.flushes += 1
                     if (self.fsync_interval_s is not None
                             and now - self._last_fsync_at >= self.fsync_interval_s
                             and self.bytes_written > self.synced_bytes):
                         self._fsync()
                         self._last_fsync_at = now
+                    self.flushes += 1  # after its fsync: a flush counted is a flush whose fsync is done
                     with self._cv:
                         self._flush_done = requested
                         self._cv.notify_all()

@@ -147,7 +147,7 @@ class FollowerCoreMachine(RuleBasedStateMachine):
             if at in STOPPED:
                 assert out.device.hold, f"entered {at.value} without telling the device to hold: {out.device}"
             if at == Mode.HOLD:
-                self.check_hold_reason(event.reason)
+                self.check_hold_reason(event.reason, last_valid_before)
         assert at == mode, f"events {[(e.from_mode, e.to_mode) for e in out.events]} end in {at}, mode is {mode}"
 
         # While following, the watchdog has not expired and the bound master's token has not gone.
@@ -205,13 +205,15 @@ class FollowerCoreMachine(RuleBasedStateMachine):
         self.applied[cmd.session_id] = (cmd.seq, cmd.engage_epoch)
         self.prev_servo = cmd
 
-    def check_hold_reason(self, reason: str) -> None:
-        """HOLD for the reason that holds: the bound token gone, the watchdog run out, a new feeder fault."""
+    def check_hold_reason(self, reason: str, last_valid_before: float | None) -> None:
+        """HOLD for the reason that holds: the bound token gone, the watchdog run out (since the last
+        valid command before this tick: one arriving after it ran out finds the follower in HOLD), a
+        new feeder fault."""
         bound = self.core.bound_session
         if reason == "master_gone":
             assert self.tokens.get(bound) is False, (reason, bound, self.tokens)
         elif reason == "watchdog":
-            assert self.last_valid is not None and self.now - self.last_valid > SAFETY.watchdog_s, reason
+            assert last_valid_before is not None and self.now - last_valid_before > SAFETY.watchdog_s, reason
         else:
             assert reason.startswith("feeder:") and reason[len("feeder:"):] in self.faults, (reason, self.faults)
 
