@@ -12,6 +12,7 @@ from typing import NamedTuple
 
 import msgspec
 import pytest
+import zenoh
 from mcap.exceptions import EndOfFile
 from mcap.reader import NonSeekingReader, make_reader
 
@@ -93,10 +94,13 @@ def sample_messages(n: int) -> list[tuple[str, bytes]]:
 
 
 def publish_all(zenoh_session, messages):
+    """Publish every message, blocking on congestion: a busy machine must delay them, never drop them
+    (a default publisher drops on a full queue, and the fixture then waited for messages never sent)."""
     publishers = {}
     for key, payload in messages:
         if key not in publishers:
-            publishers[key] = zenoh_session.declare_publisher(key)
+            publishers[key] = zenoh_session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                                              reliability=zenoh.Reliability.RELIABLE)
         publishers[key].put(payload)
     return publishers
 
@@ -130,7 +134,7 @@ def recorded(zenoh_pair, tmp_path) -> Recorded:
         token.undeclare()
         wait_until(lambda: rec.counts.get(alive_key, 0) >= 2, what="liveliness delete")
         wait_until(lambda: all(rec.counts.get(k, 0) >= 50 for k, _ in messages[:len(STREAM_TYPES)]),
-                   what="all messages")
+                   what="all messages", timeout=30.0)  # a loaded 2-core box drains slowly
         arrived_by = time.time_ns()
         wait_until(lambda: rec.counts.get(f"telecath/{SESSION}/follower/status", 0) >= 1, what="a status reply")
     queryable.undeclare()
