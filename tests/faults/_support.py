@@ -169,6 +169,15 @@ class Watch:
         with self._cond:
             return next((c for c in self.commands if c[0] >= t), None)
 
+    def first_of_engage(self, engaged: Transition, with_command: bool = True):
+        """(the first feedback sample of the engage ``engaged``, the first command of its epoch or None)."""
+        sample = self.wait(lambda: next((s for s in self.feedback if s.t >= engaged.t), None), 2.0,
+                           "feedback of the new engage")
+        if not with_command:
+            return sample, self.first_commands.get(engaged.engage_epoch)
+        return sample, self.wait(lambda: self.first_commands.get(engaged.engage_epoch), 2.0,
+                                 "the first command of the new epoch")
+
     def describe(self) -> str:
         return "; ".join(f"{e.site} {e.from_mode}->{e.to_mode} ({e.reason}, epoch {e.engage_epoch}) at {e.t:.3f}"
                          for e in sorted(self.events, key=lambda e: (e.t, e.site)))

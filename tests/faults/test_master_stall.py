@@ -62,10 +62,7 @@ def test_a_stalled_master_holds_the_follower_within_the_watchdog_and_it_resumes_
         resumed = watch.event("follower", "ENGAGED", after=hold.t, timeout_s=5.0,
                               what="the follower engaged again after SIGCONT")
         in_hold = watch.samples(after=hold.t, before=resumed.t - 1e-6)
-        first_engaged = watch.wait(lambda: next((s for s in watch.feedback if s.t >= resumed.t), None), 2.0,
-                                   "feedback of the new engage")
-        first_command = watch.wait(lambda: watch.first_commands.get(resumed.engage_epoch), 2.0,
-                                   "the first command of the new epoch")
+        first_engaged, first_command = watch.first_of_engage(resumed)
         after = wait_status(z, session, "follower", lambda s: s.mode == "ENGAGED", 3.0, "ENGAGED in the status")
     finally:
         if watch is not None:

@@ -63,10 +63,7 @@ def test_a_partition_holds_the_follower_within_the_watchdog_and_after_the_heal_i
             t_heal = sigcont(relay.pid)
         resumed = watch.event("follower", "ENGAGED", after=t_cut, epoch_above=epoch, timeout_s=5.0,
                               what="the follower engaged again after the heal")
-        first_engaged = watch.wait(lambda: next((s for s in watch.feedback if s.t >= resumed.t), None), 2.0,
-                                   "feedback of the new engage")
-        first_command = watch.wait(lambda: watch.first_commands.get(resumed.engage_epoch), 2.0,
-                                   "the first command of the new epoch")
+        first_engaged, first_command = watch.first_of_engage(resumed)
         healed = wait_status(z, session, "follower", lambda s: s.mode == "ENGAGED", 3.0, "ENGAGED in the status")
     finally:
         if watch is not None:

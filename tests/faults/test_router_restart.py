@@ -58,9 +58,7 @@ def test_a_router_killed_and_restarted_holds_the_follower_and_motion_resumes_onl
         t_up = time.monotonic()
         resumed = watch.event("follower", "ENGAGED", after=t_kill, epoch_above=epoch, timeout_s=RECONNECT_S,
                               what="the follower engaged again after the router's restart")
-        first_engaged = watch.wait(lambda: next((s for s in watch.feedback if s.t >= resumed.t), None), 2.0,
-                                   "feedback of the new engage")
-        first_command = watch.first_commands.get(resumed.engage_epoch)
+        first_engaged, first_command = watch.first_of_engage(resumed, with_command=False)
         reengage = next((e for e in watch.transitions("master", after=t_kill)
                          if e.to_mode == "ENGAGING" and e.engage_epoch == resumed.engage_epoch), None)
         wait_status(z, session, "master", lambda s: s.mode == "ENGAGED" and s.engage_epoch == resumed.engage_epoch,
