@@ -6,20 +6,11 @@ import time
 
 import pytest
 
-from telecath.core.status import FollowerStatus
 from tests.conftest import SiteProcess, site_status
+from tests.faults._support import wait_status
 from transport.session import TransportConfig, open_session
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
-
-
-def _engaged(z, session: str, timeout_s: float = 15.0) -> FollowerStatus:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        status = site_status(z, session, "follower")
-        if status is not None and status.mode == "ENGAGED":
-            return status
-    pytest.fail("the follower never engaged")
 
 
 def test_ten_8_mib_payloads_and_garbage_hold_nothing_and_every_drop_is_counted(endpoint, tmp_path):
@@ -36,7 +27,7 @@ def test_ten_8_mib_payloads_and_garbage_hold_nothing_and_every_drop_is_counted(e
         master = SiteProcess("master", "--session", session, "--connect", endpoint, "--operator", "hold")
         master.wait_ready()
         z = open_session(TransportConfig(connect=(endpoint,)))
-        before = _engaged(z, session)
+        before = wait_status(z, session, "follower", lambda s: s.mode == "ENGAGED", 15.0, "the first engage")
         time.sleep(2.0)  # the quiet spell to compare with: a measurement window, not a synchronization
         quiet = site_status(z, session, "follower")
         pub = z.declare_publisher(f"telecath/{session}/master/command")

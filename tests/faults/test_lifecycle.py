@@ -8,20 +8,10 @@ import pytest
 
 from telecath.core.status import MasterSummary, load_summary
 from tests.conftest import SiteProcess, site_status
+from tests.faults._support import wait_status
 from transport.session import TransportConfig, open_session
 
 pytestmark = pytest.mark.integration
-
-
-def _wait(z, session: str, site: str, predicate, timeout_s: float, what: str):
-    """Poll the site's status until ``predicate(status)``; the status, or fail naming ``what``."""
-    deadline = time.monotonic() + timeout_s
-    status = None
-    while time.monotonic() < deadline:
-        status = site_status(z, session, site)
-        if status is not None and predicate(status):
-            return status
-    pytest.fail(f"{what} within {timeout_s:g} s; last {site} status: {status}")
 
 
 def test_a_new_master_takes_over_within_2_s_after_a_kill_9_at_the_followers_position(endpoint, tmp_path):
@@ -34,14 +24,14 @@ def test_a_new_master_takes_over_within_2_s_after_a_kill_9_at_the_followers_posi
         first = SiteProcess("master", "--session", session, "--connect", endpoint, "--operator", "sweep")
         first.wait_ready()
         z = open_session(TransportConfig(connect=(endpoint,)))
-        engaged = _wait(z, session, "follower", lambda s: s.mode == "ENGAGED", 15.0, "the first engage")
+        engaged = wait_status(z, session, "follower", lambda s: s.mode == "ENGAGED", 15.0, "the first engage")
         first.kill()
-        held = _wait(z, session, "follower", lambda s: s.mode == "HOLD", 5.0, "HOLD after the kill")
+        held = wait_status(z, session, "follower", lambda s: s.mode == "HOLD", 5.0, "HOLD after the kill")
         assert held.hold_reason == "master_gone" and held.bound_session_id == engaged.bound_session_id
         second = SiteProcess("master", "--session", session, "--connect", endpoint, "--operator", "hold")
         second.wait_ready()
         started = time.monotonic()
-        master = _wait(z, session, "master", lambda s: s.mode == "ENGAGED", 5.0, "the new master engaged")
+        master = wait_status(z, session, "master", lambda s: s.mode == "ENGAGED", 5.0, "the new master engaged")
         took = time.monotonic() - started
         follower_now = site_status(z, session, "follower")
         assert follower_now.mode == "ENGAGED" and follower_now.bound_session_id == master.session_id
@@ -70,15 +60,15 @@ def test_a_restarted_follower_moves_only_on_an_engage_made_after_it_appeared(end
         first = SiteProcess("follower", "--session", session, "--connect", endpoint)
         first.wait_ready()
         z = open_session(TransportConfig(connect=(endpoint,)))
-        before = _wait(z, session, "follower", lambda s: s.mode == "ENGAGED", 15.0, "the first engage")
+        before = wait_status(z, session, "follower", lambda s: s.mode == "ENGAGED", 15.0, "the first engage")
         first.kill()
-        _wait(z, session, "master", lambda s: s.mode in ("FOLLOWER_LOST", "FOLLOWER_HOLD"), 5.0,
+        wait_status(z, session, "master", lambda s: s.mode in ("FOLLOWER_LOST", "FOLLOWER_HOLD"), 5.0,
               "the master noticing the follower is gone")
         second = SiteProcess("follower", "--session", session, "--connect", endpoint, summary=tmp_path / "f.json")
         second.wait_ready()
-        after = _wait(z, session, "follower", lambda s: s.mode == "ENGAGED", 10.0, "an engage of the new follower")
+        after = wait_status(z, session, "follower", lambda s: s.mode == "ENGAGED", 10.0, "an engage of the new follower")
         assert after.engage_epoch > before.engage_epoch  # a new engage, not the epoch the old process followed
-        _wait(z, session, "master", lambda s: s.mode == "ENGAGED" and s.engage_epoch == after.engage_epoch, 5.0,
+        wait_status(z, session, "master", lambda s: s.mode == "ENGAGED" and s.engage_epoch == after.engage_epoch, 5.0,
               "the master engaged on the new follower's epoch")  # its status is a 20 Hz snapshot: it may lag
     finally:
         if z is not None:
