@@ -15,8 +15,10 @@ from telecath.core.joints import Forces, Joints
 class FollowerDevice(Protocol):
     """The follower robot as the control loop sees it (CRTK-like names).
 
-    Positions in interface units (T mm, R deg, B deg). ``update(now)`` advances a
-    simulation or polls the hardware; it must return quickly (called every tick).
+    Positions in interface units (T mm, R deg, B deg). Each tick, as in ros2_control's
+    read/update/write cycle: ``update(now)`` advances a simulation or reads the hardware, the core
+    decides on that reading (``servo_jp``/``hold``), then ``write(now)`` sends the result to the
+    device. Both must return quickly.
     """
 
     def measured_js(self) -> Joints:
@@ -35,7 +37,10 @@ class FollowerDevice(Protocol):
         """Interaction forces to feed back to the master."""
 
     def update(self, now: float) -> None:
-        """Advance to monotonic time ``now`` (s)."""
+        """Advance to, or read the device at, monotonic time ``now`` (s)."""
+
+    def write(self, now: float) -> None:
+        """Send what this tick decided to the device (a no-op for a device that servos itself)."""
 
     def close(self) -> None:
         """Release the device."""

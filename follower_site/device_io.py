@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from follower_site.core import DeviceCommand, FollowerReading
+from follower_site.core import DeviceCommand, FollowerCore, FollowerInbox, FollowerOutput, FollowerReading
 from follower_site.device import FollowerDevice
 
 
@@ -23,3 +23,14 @@ def apply_device_command(device: FollowerDevice, command: DeviceCommand) -> None
     if command.servo is not None:
         device.servo_jp(command.servo)
 
+
+
+def follower_tick(core: FollowerCore, device: FollowerDevice, now: float, inbox: FollowerInbox) -> FollowerOutput:
+    """One follower tick: the device is read at ``now``, the core decides, its command is applied and
+    written. A device that acted on its old setpoint before the core decided would move towards it
+    for a tick after a host stall (the follower crept 0.1 mm in HOLD)."""
+    device.update(now)
+    out = core.step(now, inbox, read_follower(device, core.mechanism))
+    apply_device_command(device, out.device)
+    device.write(now)
+    return out

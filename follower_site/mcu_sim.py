@@ -270,11 +270,12 @@ class McuSim:
         if tau <= self.config.extrapolation_s:
             return p1, v1, np.where(stops, 0.0, a0)
         d = self._stale_decel
-        tb = np.minimum(tau - self.config.extrapolation_s, np.abs(v1) / d)
+        late = tau - self.config.extrapolation_s
+        braking = late < np.abs(v1) / d  # by time, not by v2 != 0: rounding leaves v2 ~ 1e-15 at the stop
+        tb = np.where(braking, late, np.abs(v1) / d)
         sign = np.sign(v1)
         p2 = p1 + v1 * tb - 0.5 * sign * d * tb * tb
-        v2 = v1 - sign * d * tb
-        braking = np.abs(v2) > 0.0
+        v2 = np.where(braking, v1 - sign * d * tb, 0.0)
         return p2, v2, np.where(braking, -sign * d, 0.0)
 
     # ------------------------------------------------------------------ homing (firmware routine)

@@ -149,9 +149,12 @@ class MechanismFollowerDevice:
         if self._offset is None:
             self._offset = self._reading.t - now
         self.mcu.step_to(now + self._offset)
-        reading = self.mcu.read()
-        self._reading = reading
-        state = self._state
+        self._reading = self.mcu.read()
+
+    def write(self, now: float) -> None:
+        """Run the feeder's sequencer on this tick's reading and setpoint (or HOLD) and send the
+        board its targets."""
+        state, reading = self._state, self._reading
         if state is None:
             return
         before = state.faults

@@ -192,16 +192,19 @@ def coast(axis: Axis, tau: float, extrapolation_s: float, decel: float) -> Axis:
     p, v, a = axis.p, axis.v, axis.a
     t1 = min(tau, extrapolation_s)
     v1 = v + a * t1
-    if v1 * v < 0.0:
+    stops = v1 * v < 0.0  # the acceleration would reverse it: stop at the zero crossing
+    if stops:
         t1 = -v / a
-        v1, a = 0.0, 0.0
     p1 = p + v * t1 + 0.5 * a * t1 * t1
+    if stops:
+        v1, a = 0.0, 0.0
     if tau <= extrapolation_s or v1 == 0.0:
         return Axis(p1, v1, a if tau <= extrapolation_s else 0.0)
-    tb = min(tau - extrapolation_s, abs(v1) / decel)
+    late, stop = tau - extrapolation_s, abs(v1) / decel
     sign = math.copysign(1.0, v1)
-    v2 = v1 - sign * decel * tb
-    return Axis(p1 + v1 * tb - 0.5 * sign * decel * tb * tb, v2, -sign * decel if v2 != 0.0 else 0.0)
+    if late >= stop:  # stopped (decided by time: rounding would leave v2 ~ 1e-15 and a braking a)
+        return Axis(p1 + v1 * stop - 0.5 * sign * decel * stop * stop, 0.0, 0.0)
+    return Axis(p1 + v1 * late - 0.5 * sign * decel * late * late, v1 - sign * decel * late, -sign * decel)
 
 
 # --------------------------------------------------------------------------- estimates from the encoders

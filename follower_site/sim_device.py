@@ -56,5 +56,8 @@ class LagFollowerDevice:
             limit = vmax * dt
             self._q[i] += max(-limit, min(limit, step))
 
+    def write(self, now: float) -> None:
+        pass  # the simulated servo acts on its setpoint in update()
+
     def close(self) -> None:
         pass

@@ -13,7 +13,7 @@ import zenoh
 from follower_site.device import FollowerDevice, MechanismReporting
 from follower_site.catheter_sim import TipPublisher
 from follower_site.core import FollowerCore, FollowerCoreConfig, FollowerInbox
-from follower_site.device_io import apply_device_command, read_follower
+from follower_site.device_io import follower_tick
 from follower_site.report import follower_status, follower_summary
 from telecath.core import keys
 from telecath.core.loop import LoopTimer, Periodic, StopFlag, run_fixed_rate
@@ -103,12 +103,9 @@ class FollowerSite:
             self.tip_pub.put(self.catheter, self.core.bound_session or "", now, self.core.applied_seq)
 
     def tick(self, now: float) -> None:
-        device = self.device
-        device.update(now)
         applied_before = self.core.applied_seq
-        out = self.core.step(now, FollowerInbox(self._mailbox.drain(), self._presence.drain(),
-                                                self.rt.heartbeat.rtt.smoothed_s), read_follower(device, self.core.mechanism))
-        apply_device_command(device, out.device)
+        out = follower_tick(self.core, self.device, now, FollowerInbox(
+            self._mailbox.drain(), self._presence.drain(), self.rt.heartbeat.rtt.smoothed_s))
         if self.config.record_apply_times and self.core.applied_seq != applied_before:
             self.apply_times.append((self.core.applied_seq, now))
         for cmd, t_recv in out.accepted:

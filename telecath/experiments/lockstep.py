@@ -22,7 +22,7 @@ import numpy as np
 
 from follower_site.core import FollowerCore, FollowerCoreConfig, FollowerInbox
 from follower_site.device import FollowerDevice
-from follower_site.device_io import apply_device_command, read_follower
+from follower_site.device_io import follower_tick
 from follower_site.haptics import TRACE_FIELDS, ContactFollowerDevice, FollowerHaptics
 from follower_site.safety import SafetyConfig
 from master_site.core import MasterCore, MasterCoreConfig, MasterInbox
@@ -92,10 +92,7 @@ class LockstepSites:
             self.after_master(now)
 
     def follower_tick(self, now: float) -> None:
-        device = self.follower_device
-        device.update(now)
-        out = self.follower.step(now, FollowerInbox(self.m2f.receive(now), (), self.rtt_s), read_follower(device, self.follower.mechanism))
-        apply_device_command(device, out.device)
+        out = follower_tick(self.follower, self.follower_device, now, FollowerInbox(self.m2f.receive(now), (), self.rtt_s))
         self.f2m.send(now, out.feedback)
         if self.after_follower is not None:
             self.after_follower(now)

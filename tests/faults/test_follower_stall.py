@@ -4,10 +4,11 @@ only on a new engage (docs/faults.md).
 
 While the follower is stopped its (simulated) board runs on: it extrapolates the last target for
 5 ms and brakes it to rest, so on waking the follower stands where the board braked it, past its
-last setpoint. One finding is kept here as a strict xfail (docs/faults.md): after waking it creeps
-back towards its pre-stall setpoint while it HOLDs (0.1 mm, 0.2 deg): the wake tick's device update
-runs the feeder's sequencer towards that old setpoint before the core decides HOLD. (A stall a little
-past the watchdog once did not HOLD it at all; that is fixed.)
+last setpoint, and stays there until the new engage. Three findings here are fixed: a stall a little
+past the watchdog once did not HOLD it at all; after waking it crept back towards its pre-stall
+setpoint (0.1 mm) because the device ran the feeder's sequencer before the core decided HOLD; and it
+crept 0.4 deg because the board's braked target kept a braking acceleration after it had stopped (a
+1e-15 residual velocity), which held the drive short of the target until the host moved it on.
 """
 
 from __future__ import annotations
@@ -166,10 +167,6 @@ def test_a_follower_stalled_past_the_masters_timeout_is_lost_and_moves_again_onl
         (stall.first_command.setpoint, stall.awake[-1].measured)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "product bug: after a host stall the follower's HOLD creeps back towards its pre-stall setpoint "
-    "(0.1 mm, 0.2 deg): on the wake tick MechanismFollowerDevice.update runs the sequencer towards the "
-    "old target before FollowerCore.step decides HOLD (follower_site/site.py tick order); docs/faults.md"))
 def test_a_follower_that_wakes_from_a_stall_stays_where_it_stands_until_the_new_engage(long_stall):
     stall = long_stall.stalls[0]
     moved = max_move(stall.awake, stall.awake[0].measured)

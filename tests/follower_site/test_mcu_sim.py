@@ -1,11 +1,12 @@
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from follower_site.device import FollowerMcu, GripState, HomingPhase
 from follower_site.drives import CART_T, DRIVE_KEYS, FEEDER_R, HANDLER_R, HANDLER_T, FollowerDrives
 from follower_site.mcu_sim import McuConfig, McuSim
+from follower_site.sequencer import Axis, coast
 
 CONFIG = McuConfig()
 DT = 1.0 / CONFIG.rate_hz
@@ -83,6 +84,28 @@ def test_pid_tracks_a_feed_forward_ramp_closely():
             # the reading comes after this tick's motion: compare with where the ramp is one tick later
             worst = np.maximum(worst, np.abs(np.array(mcu.read().position) - v * (t + DT)))
     assert np.all(worst <= 3 * res), worst / res  # within a few encoder counts
+
+
+@settings(max_examples=40, deadline=None)
+@example(v=26.985669089226363, a=56.76959711834209, stall_s=1.004)  # stopped 0.38 deg short once
+@given(v=st.floats(-40.0, 40.0), a=st.floats(-200.0, 200.0), stall_s=st.floats(0.05, 2.0))
+def test_a_target_left_moving_by_a_stalled_host_brakes_and_the_drive_settles_on_it(v, a, stall_s):
+    """The host stops sending while the rotation target moves: the board brakes the target to rest
+    and its drive stands on it; the sequencer's coast (its model of the board) agrees exactly."""
+    mcu = homed()
+    start = mcu.read().position
+    mcu.set_targets(start, [0.0, v, 0.0, 0.0, 0.0], [0.0, a, 0.0, 0.0, 0.0])
+    t_set = mcu.t
+    mcu.step_to(t_set + stall_s)
+    target, v_ff, a_ff = (x[HANDLER_R] for x in mcu._interpolated())
+    ext, decel = CONFIG.extrapolation_s, CONFIG.stale_decel[HANDLER_R]
+    modelled = coast(Axis(start[HANDLER_R], v, a), mcu.t - t_set, ext, decel)
+    assert (modelled.p, modelled.v, modelled.a) == pytest.approx((target, v_ff, a_ff), abs=1e-9)
+    if stall_s > ext + (abs(v) + abs(a) * ext) / decel + 0.01:  # long enough to have stopped
+        assert v_ff == 0.0 and a_ff == 0.0, (v_ff, a_ff)
+        mcu.step_to(mcu.t + 0.3)
+        res = CONFIG.drives.array("resolution")[HANDLER_R]
+        assert abs(mcu.read().position[HANDLER_R] - target) <= 2 * res, (mcu.read().position[HANDLER_R], target)
 
 
 def test_velocity_never_leaves_the_safe_range_even_on_a_huge_step():

@@ -30,6 +30,7 @@ class Clock:
             if setpoint is not None:
                 self.dev.servo_jp(setpoint)
             self.dev.update(self.t)
+            self.dev.write(self.t)
             self.min_holding = min(self.min_holding, sum(self.dev.mcu.truth().holding))
             if until is not None and until(self.dev):
                 return
@@ -62,8 +63,9 @@ def test_an_unhomed_device_ignores_setpoints():
     config = MechanismConfig()
     dev = MechanismFollowerDevice(config, McuSim(config.mcu_config(), initial=SIM_START))
     dev.servo_jp(Joints(10.0, 0, 0))
-    dev.update(0.0)
-    dev.update(0.1)
+    for t in (0.0, 0.1):
+        dev.update(t)
+        dev.write(t)
     assert dev.faults() == ["not_homed"] and dev.setpoint_js() == Joints.ZERO
 
 

@@ -64,6 +64,7 @@ class Run:
                 self.last_stall = self.t
             self.dev.servo_jp(setpoint)
             self.dev.update(self.t)
+            self.dev.write(self.t)
             self._observe()
 
     def _observe(self) -> None:
