@@ -15,6 +15,7 @@ from follower_site.catheter_sim import TipPublisher
 from follower_site.core import FollowerCore, FollowerCoreConfig, FollowerInbox
 from follower_site.device_io import follower_tick
 from follower_site.report import follower_status, follower_summary
+from follower_site.shape import DEFAULT_SHAPE_HZ, ShapePublisher, TipMapShape, wall_of
 from telecath.core import keys
 from telecath.core.loop import LoopTimer, Periodic, StopFlag, run_fixed_rate
 from telecath.core.messages import FeederState, FollowerState, MasterCommand
@@ -31,6 +32,7 @@ class FollowerConfig:
     state_hz: float = 50.0
     heartbeat_hz: float = 100.0
     status_hz: float = 20.0
+    shape_hz: float = DEFAULT_SHAPE_HZ  # the centerline for observers (follower_site/shape.py); needs a catheter
     core: FollowerCoreConfig = FollowerCoreConfig()
     record_apply_times: bool = False  # keep (seq, t_applied) of every command (latency benchmark)
 
@@ -64,6 +66,8 @@ class FollowerSite:
         self.feedback_pub = link.publisher("feedback")
         self.event_pub = link.publisher("event")
         self.tip_pub = TipPublisher(link) if catheter is not None else None
+        # the centerline's source: a live rod model replaces TipMapShape here (follower_site/shape.py)
+        self.shape_pub = ShapePublisher(link, TipMapShape(catheter), wall_of(device)) if catheter is not None else None
         self._liveliness_sub = runtime.zenoh.liveliness().declare_subscriber(
             keys.liveliness_pattern(runtime.session_name, "master"), self._on_master_liveliness, history=True)
         runtime.declare_alive(self.instance_id)
@@ -95,6 +99,7 @@ class FollowerSite:
             Periodic(cfg.state_hz, self._publish_state),
             Periodic(cfg.heartbeat_hz, lambda now: self.rt.send_heartbeat(self.core.bound_session or "", now)),
             Periodic(cfg.status_hz, self._update_live),
+            *([Periodic(cfg.shape_hz, self._publish_shape)] if self.shape_pub is not None else []),
         ], duration_s)
 
     def _tick_and_tip(self, now: float) -> None:
@@ -113,6 +118,9 @@ class FollowerSite:
         self.feedback_pub.put(out.feedback)
         for event in out.events:
             self.event_pub.put(event)
+
+    def _publish_shape(self, now: float) -> None:
+        self.shape_pub.put(self.core.bound_session or "", now, self.catheter.joints, self.core.applied_seq)
 
     def _publish_state(self, now: float) -> None:
         self._state_seq += 1

@@ -44,6 +44,7 @@ STREAM_QOS: dict[str, StreamQoS] = {
     "heartbeat": CONTROL,
     "state": EVENTS,
     "tip": EVENTS,
+    "shape": EVENTS,
     "event": EVENTS,
 }
 

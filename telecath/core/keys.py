@@ -40,3 +40,8 @@ def liveliness_pattern(session: str, site: str) -> str:
 
 def session_pattern(session: str) -> str:
     return f"{ROOT}/{session}/**"
+
+
+def shape_key(session: str) -> str:
+    """The follower's catheter centerline for observers (``CatheterShape``, docs/protocol.md)."""
+    return stream_key(session, "follower", "shape")

@@ -151,6 +151,26 @@ class TipState(msgspec.Struct, kw_only=True):
     version: int = PROTOCOL_VERSION
 
 
+class CatheterShape(msgspec.Struct, kw_only=True):
+    """Follower -> observers: the catheter's centerline (stream ``shape``, 30 Hz; follower_site/shape.py).
+
+    ``points_cm``: the active section's centerline, base (the feeder exit) to tip, in the follower's
+    world frame (cm); ``source``: ``tip_map`` (a curve through the tip map's base and tip poses) or
+    ``rod_model`` (a live rod model's nodes); ``measured``: the joints it was computed from;
+    ``wall_T_mm``: a simulated tissue wall across the insertion axis at this follower T (None: none).
+    """
+
+    session_id: str
+    seq: int
+    t_send: float
+    points_cm: list[tuple[float, float, float]]
+    source: str = "tip_map"
+    measured: Joints = Joints.ZERO
+    command_seq: int = 0
+    wall_T_mm: float | None = None
+    version: int = PROTOCOL_VERSION
+
+
 class Transition(msgspec.Struct, frozen=True, kw_only=True):
     """One mode change of a site (stream ``event``): from which mode to which, when and why.
 
@@ -175,6 +195,7 @@ STREAM_TYPES: dict[str, type] = {
     "heartbeat": Heartbeat,
     "tip": TipState,
     "event": Transition,
+    "shape": CatheterShape,
 }
 
 _encoder = msgspec.msgpack.Encoder()

@@ -46,7 +46,8 @@ pytestmark = pytest.mark.integration
 SESSION = "rec"
 STREAMS = {f"telecath/{SESSION}/master/command", f"telecath/{SESSION}/follower/feedback",
            f"telecath/{SESSION}/follower/state", f"telecath/{SESSION}/master/heartbeat",
-           f"telecath/{SESSION}/follower/heartbeat", f"telecath/{SESSION}/follower/tip"}
+           f"telecath/{SESSION}/follower/heartbeat", f"telecath/{SESSION}/follower/tip",
+           f"telecath/{SESSION}/follower/shape"}
 
 
 def wait_until(predicate, timeout=20.0, what="condition"):

@@ -21,6 +21,7 @@ from telecath.core.errors import UserError
 from telecath.core.joints import Forces, Joints
 from telecath.core.messages import (
     STREAM_TYPES,
+    CatheterShape,
     Feedback,
     FollowerState,
     Heartbeat,
@@ -89,6 +90,8 @@ def sample_messages(n: int) -> list[tuple[str, bytes]]:
                 direction=(1.0, 0.0, 0.0), measured=Joints(i * 0.1, 2.0, -3.0), command_seq=i))),
             (f"telecath/{SESSION}/follower/event", encode(Transition(
                 site="follower", seq=i, t=i * 1e-3, from_mode="ENGAGED", to_mode="HOLD", reason="watchdog"))),
+            (f"telecath/{SESSION}/follower/shape", encode(CatheterShape(
+                session_id="a" * 16, seq=i, t_send=i * 1e-3, points_cm=[(16.5, -3.6, 38.8), (24.5, -3.6, 38.8)]))),
         ]
     return out
 
@@ -537,7 +540,7 @@ def test_bad_fsync_intervals_and_gap_thresholds_are_refused(zenoh_pair, tmp_path
 
 def control_messages(first: int, n: int) -> list[tuple[str, bytes]]:
     """``n`` command + feedback pairs from seq ``first`` (only these control streams count for gaps)."""
-    return [(k, p) for k, p in sample_messages(first + n - 1)[6 * (first - 1):]
+    return [(k, p) for k, p in sample_messages(first + n - 1)[len(STREAM_TYPES) * (first - 1):]
             if k.endswith(("/master/command", "/follower/feedback"))]
 
 
