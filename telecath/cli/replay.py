@@ -6,6 +6,9 @@ liveliness tokens gone and back). ``--publish``: re-publish the recorded stream 
 ``--session NEW`` if given) at the recorded timing divided by ``--speed``; refuses when a
 site is alive in the target session unless ``--force`` (a replayed command could drive a
 follower). ``--repair OUT.mcap``: rewrite a truncated file (killed recorder) as a finished one.
+``--to-foxglove OUT.mcap``: a copy with the Foxglove channels (JSON mirrors, the 3D scene) derived from the
+received bytes, for files recorded before they existed. ``--plot OUT.png``: joints, forces, RTT and modes
+over time (matplotlib, the ``plot`` extra).
 """
 
 from __future__ import annotations
@@ -30,6 +33,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     what.add_argument("--summary", action="store_true", help="print what the file holds (default)")
     what.add_argument("--publish", action="store_true", help="re-publish the recorded samples over Zenoh")
     what.add_argument("--repair", metavar="OUT.mcap", help="write a finished copy of a truncated recording")
+    what.add_argument("--to-foxglove", metavar="OUT.mcap",
+                      help="write a copy with the Foxglove channels (JSON mirrors with schemas, 3D scene, transforms) "
+                           "derived from the received bytes, e.g. of a file recorded before they existed")
+    what.add_argument("--plot", metavar="OUT.png",
+                      help="draw joints (commanded vs measured), forces, RTT and modes over time (needs matplotlib: "
+                           "pip install 'telecath[plot]')")
     parser.add_argument("--speed", default="1", metavar="X", help="--publish: playback speed factor (default 1)")
     parser.add_argument("--session", metavar="NEW", help="--publish: publish under this session name instead")
     parser.add_argument("--force", action="store_true",
@@ -47,6 +56,10 @@ def run(args: argparse.Namespace) -> int:
     speed = parse_positive_float(args.speed, "--speed")
     if not args.publish and (args.session or args.speed != "1" or args.force):
         raise UserError("--speed, --session and --force only apply with --publish")
+    if args.to_foxglove:
+        return _to_foxglove(args)
+    if args.plot:
+        return _plot(args)
     if args.repair:
         summary = repair(args.file, args.repair)
         _print_summary(summary, args.json, header=f"repaired {args.file} -> {args.repair}")
@@ -94,6 +107,32 @@ def _print_summary(summary: dict, as_json: bool, header: str | None = None) -> N
                       f"{_gap_reason(gap)}", highlight=False, soft_wrap=True)
 
 
+def _to_foxglove(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from telecath.observe.recording import convert_for_foxglove
+
+    out = Path(args.to_foxglove)
+    if out.suffix != ".mcap":
+        raise UserError(f"--to-foxglove: expected an OUT.mcap path, got {args.to_foxglove!r}")
+    if out.exists() and out.resolve() != Path(args.file).resolve():
+        raise UserError(f"--to-foxglove: {out} already exists (choose another file)")
+    summary = convert_for_foxglove(args.file, out)
+    _print_summary(summary, args.json, header=f"converted {args.file} -> {out} (Foxglove channels added)")
+    return 0
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from telecath.observe.view_plot import plot_recording
+
+    result = plot_recording(args.file, args.plot)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"wrote {result['path']}: {', '.join(result['panels'])}", file=sys.stderr)
+    return 0
+
+
 def _gap_reason(gap: dict) -> str:
     if gap.get("reason") == "liveliness":
         return f"liveliness: the {gap.get('site', '?')} site's token was gone"
@@ -117,6 +156,7 @@ def _publish(args: argparse.Namespace, speed: float) -> int:
     if not target:
         raise UserError(f"{args.file}: no recorded session name; give --session NEW")
     transport = require_endpoint(transport_from_args(args), "replay --publish")
+    _require_master_identity(transport, target)
     z = open_session(transport)
     try:
         alive = live_sites(z, target)
@@ -140,6 +180,17 @@ def _publish(args: argparse.Namespace, speed: float) -> int:
     if args.json:
         print(json.dumps(result))
     return 130 if result["stopped"] else 0
+
+
+def _require_master_identity(transport, target: str) -> None:
+    """With a deployment's certificate (``--config``), only the master identity of the target session
+    may publish the master's streams (the router drops anyone else's without a word): say so first."""
+    from transport.deployment.tls_files import config_identity
+
+    identity = config_identity(transport.config_file) if transport.config_file else None
+    if identity is not None and identity != f"master.{target}":
+        raise UserError(f"replay --publish: --config presents {identity!r}, but the deployment's router lets only "
+                        f"master.{target} publish in session {target!r} (use that identity's config)")
 
 
 def _stderr_console():
