@@ -23,6 +23,7 @@ from rich.console import Console
 from rich.table import Table
 
 from sim.scripted import MOTIONS, motion_by_name
+from telecath.cli.loop_flags import add_demo_loop_arguments, demo_loop_argv
 from telecath.core.errors import UserError
 from telecath.core.status import (AnyStatus, FollowerStatus, FollowerSummary, LoopStatus, MasterStatus, MasterSummary,
                                   RttStatus, load_summary)
@@ -74,6 +75,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--port", type=int, help="follower listen port on 127.0.0.1 (default: a free one)")
     parser.add_argument("--keep-logs", metavar="DIR", help="keep the sites' logs and summaries in DIR")
     add_rate_argument(parser)
+    add_demo_loop_arguments(parser)
     add_impairment_arguments(parser)
 
 
@@ -83,6 +85,7 @@ def run(args: argparse.Namespace) -> int:
     if duration <= 0:
         raise UserError("--duration: must be > 0")
     rate = rate_from_args(args)
+    loop_argv = demo_loop_argv(args, rate)
     profile = profile_from_args(args)  # validates impairment flags before anything starts
     if parse_duration(args.watchdog, "--watchdog") <= 0:
         raise UserError("--watchdog: must be > 0")
@@ -104,16 +107,20 @@ def run(args: argparse.Namespace) -> int:
     with SitePair(log_dir, shared, endpoint) as sites:
         try:
             sites.start_follower("--watchdog", args.watchdog, "--summary", str(log_dir / "follower.json"),
-                                 *(["--stroke-mm", args.stroke_mm] if args.stroke_mm else []))
+                                 *(["--stroke-mm", args.stroke_mm] if args.stroke_mm else []), *loop_argv["follower"])
             sites.start_master("--duration", str(duration), "--operator", args.operator,
-                               "--summary", str(log_dir / "master.json"))
+                               "--summary", str(log_dir / "master.json"), *loop_argv["master"])
             observer = Observer(session, endpoint, query_timeout_s=0.3)
             _watch(args, sites, observer, faults, t_fault, duration)
         finally:
             last_status = observer.latest if observer else {}
+            loops = {name: (child.ready_event() or {}).get("loop") if child is not None else None
+                     for name, child in (("master", sites.master), ("follower", sites.follower))}
             if observer is not None:
                 observer.close()
     summary = _summarize(log_dir, last_status, t_fault, duration, profile.to_dict(), session, endpoint)
+    for name, loop in loops.items():
+        summary["sites"][name]["loop_tuning"] = loop
     if not args.json:
         _print_human(summary)
     else:

@@ -19,9 +19,10 @@ from sim.scripted import MOTIONS, motion_by_name, scenario_motion
 from telecath.cli import haptic_setup
 from telecath.core.errors import UserError
 from telecath.core.joints import JointLimits, Joints
-from telecath.core.loop import LoopTuning, StopFlag, allowed_cpus, set_loop_tuning, tuned_loop_thread
+from telecath.cli.loop_flags import add_loop_arguments, tuning_from_args
+from telecath.core.loop import LoopTuning, StopFlag, set_loop_tuning, tuned_loop_thread
 from telecath.core.status import encode_json
-from telecath.core.units import parse_duration, parse_float
+from telecath.core.units import parse_duration
 from transport.flags import (
     add_impairment_arguments,
     add_rate_argument,
@@ -34,10 +35,6 @@ from transport.runtime import SiteRuntime
 from transport.session import add_transport_arguments, transport_from_args
 
 SITE_SWITCH_INTERVAL_S = 0.0005
-# The loop's defaults (flags below; measured with benchmarks/loop_jitter.py, deploy/README.md): the
-# collector frozen after start-up and run between ticks, a 50 µs spin before each deadline; no CPU
-# pinning and no real-time priority unless asked for (both need a machine and rights to spare).
-SITE_TUNING = LoopTuning(gc=True, spin_s=50e-6)
 
 
 def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
@@ -77,54 +74,6 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
     add_transport_arguments(parser)
     add_impairment_arguments(parser)
     haptic_setup.add_site_arguments(parser, name)
-
-
-def add_loop_arguments(parser: argparse.ArgumentParser) -> None:
-    g = parser.add_argument_group("loop timing (deploy/README.md)")
-    g.add_argument("--gc-freeze", action=argparse.BooleanOptionalAction, default=SITE_TUNING.gc,
-                   help="freeze the garbage collector after start-up and collect the young generation between "
-                        "ticks only (default on; --no-gc-freeze: Python's automatic collection)")
-    g.add_argument("--spin-us", default=f"{SITE_TUNING.spin_s * 1e6:g}", metavar="US",
-                   help="sleep until this long before each deadline, then busy-wait on the clock "
-                        f"(default {SITE_TUNING.spin_s * 1e6:g}; 0: sleep all the way)")
-    g.add_argument("--cpu", metavar="N", help="pin the loop thread to CPU N (default: not pinned)")
-    g.add_argument("--rt-priority", metavar="N",
-                   help="run the loop thread SCHED_FIFO at priority N, 1-99 (needs root, CAP_SYS_NICE or "
-                        "LimitRTPRIO; default: normal scheduling)")
-    g.add_argument("--rt-io-priority", metavar="M",
-                   help="with --rt-priority N: also run the site's other threads (Zenoh I/O and callbacks, which "
-                        "take the GIL) SCHED_FIFO at M < N, so none is preempted while the loop waits for the GIL "
-                        "(default: normal scheduling)")
-
-
-def tuning_from_args(args: argparse.Namespace, rate_hz: float) -> LoopTuning:
-    """The loop's :class:`LoopTuning` from the flags; a bad value is a one-line UserError."""
-    period_us = 1e6 / rate_hz
-    spin_us = parse_float(args.spin_us, "--spin-us", unit="µs")
-    if not 0 <= spin_us < period_us:
-        raise UserError(f"--spin-us: must be 0 or more and below the loop period ({period_us:g} µs at "
-                        f"{rate_hz:g} Hz), got {args.spin_us}")
-    cpu = _parse_int(args.cpu, "--cpu", 0, None) if args.cpu is not None else None
-    cpus = allowed_cpus()
-    if cpu is not None and cpus is not None and cpu not in cpus:
-        raise UserError(f"--cpu {cpu}: not a CPU this process may use (allowed: {','.join(map(str, sorted(cpus)))})")
-    rt = _parse_int(args.rt_priority, "--rt-priority", 1, 99) if args.rt_priority is not None else None
-    rt_io = _parse_int(args.rt_io_priority, "--rt-io-priority", 1, 99) if args.rt_io_priority is not None else None
-    if rt_io is not None and (rt is None or rt_io >= rt):
-        raise UserError(f"--rt-io-priority: needs --rt-priority N and must be below it, got {rt_io}"
-                        + (f" with --rt-priority {rt}" if rt is not None else " without --rt-priority"))
-    return LoopTuning(gc=bool(args.gc_freeze), spin_s=spin_us / 1e6, cpu=cpu, rt_priority=rt, rt_io_priority=rt_io)
-
-
-def _parse_int(text: str, flag: str, lo: int, hi: int | None) -> int:
-    try:
-        value = int(text)
-    except (TypeError, ValueError):
-        raise UserError(f"{flag}: expected a whole number, got {text!r}") from None
-    if value < lo or (hi is not None and value > hi):
-        span = f"{lo}-{hi}" if hi is not None else f">= {lo}"
-        raise UserError(f"{flag}: must be {span}, got {text!r}")
-    return value
 
 
 def _parse_scale(text: str, flag: str = "--scale"):

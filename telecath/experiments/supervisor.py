@@ -47,6 +47,10 @@ class SiteChild:
                 self._ready.set()
         self._ready.set()  # stdout closed: the process is ending; wake any waiter
 
+    def ready_event(self) -> dict | None:
+        """The site's ``ready`` event (its transport, impairment and loop settings), once it said it."""
+        return next((e for e in self.events if e.get("event") == "ready"), None)
+
     def wait_ready(self, timeout: float) -> None:
         """Return once the site said ``ready``; raise with its error if it ended or timed out first."""
         if not self._ready.wait(timeout):

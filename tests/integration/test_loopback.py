@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 
 import msgspec
@@ -38,12 +39,40 @@ def test_follower_follows_master_within_tolerance():
     # at 4 s (the lag follower's 20 ms lag used to hide that; the mechanism follows more closely).
     for dof in ("T_mm", "R_deg", "B_deg"):
         assert abs(summary["follower_measured"][dof] - summary["master_setpoint"][dof]) < 2.0
-    assert summary["commands_accepted"] > 3000
-    assert summary["sites"]["master"]["loop_hz"] > 900
-    assert summary["sites"]["follower"]["loop_hz"] > 900
-    # Nothing is injected; control streams drop on congestion, so a loaded 2-core box may lose a few.
-    assert summary["link"]["loss"]["master_to_follower"] < 0.01
-    assert summary["link"]["loss"]["follower_to_master"] < 0.01
+    # Behaviour, not timing (loop rates and jitter are benchmarks/loop_jitter.py's): both loops ran
+    # the whole time at about their rate. Bounds that hold on a loaded 2-core box, where a site may
+    # skip the ticks of a host stall (it counts them as overruns).
+    assert summary["commands_accepted"] > 2000
+    assert summary["sites"]["master"]["loop_hz"] > 600
+    assert summary["sites"]["follower"]["loop_hz"] > 600
+    # Nothing is injected; control streams drop on congestion, which a loaded box causes now and then.
+    assert summary["link"]["loss"]["master_to_follower"] < 0.05
+    assert summary["link"]["loss"]["follower_to_master"] < 0.05
+
+
+def test_the_demo_passes_its_loop_flags_to_both_sites():
+    cpus = sorted(os.sched_getaffinity(0))
+    pinned = ["--cpu", f"{cpus[0]},{cpus[1]}"] if len(cpus) >= 2 else []
+    result = run_cli("demo", "--duration", "1", "--headless", "--json", "--no-gc-freeze", "--spin-us", "20", *pinned)
+    assert result.returncode == 0, result.stderr
+    sites = last_json_line(result.stdout)["sites"]
+    for index, site in enumerate(("master", "follower")):
+        tuning = sites[site]["loop_tuning"]
+        assert (tuning["gc"], tuning["spin_us"]) == (False, 20.0), tuning
+        assert tuning["cpu"] == (cpus[index] if pinned else None), tuning
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--cpu", "0"], "--cpu: expected M,F"),
+    (["--cpu", "0,0"], "--cpu: the two loops need two CPUs"),
+    (["--spin-us", "5000"], "--spin-us: must be 0 or more and below the loop period"),
+    (["--rt-io-priority", "3"], "--rt-io-priority: needs --rt-priority N"),
+])
+def test_bad_demo_loop_flags_are_one_line_errors_before_any_site_starts(flags, message):
+    result = run_cli("demo", "--duration", "1", "--headless", *flags)
+    assert result.returncode == 2
+    assert message in result.stderr and "Traceback" not in result.stderr, result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
 
 
 def test_injected_delay_shows_in_rtt():

@@ -421,7 +421,7 @@ def _site_args(*flags, command="master"):
 
 
 def test_site_loop_flags_defaults_and_values():
-    from telecath.cli.site import SITE_TUNING, tuning_from_args
+    from telecath.cli.loop_flags import SITE_TUNING, tuning_from_args
 
     assert tuning_from_args(_site_args(), 1000.0) == SITE_TUNING
     cpu = min(os.sched_getaffinity(0))
@@ -450,7 +450,7 @@ def test_site_loop_flags_defaults_and_values():
     (["--rt-priority", "20", "--rt-io-priority", "0"], 1000.0, ["--rt-io-priority", "1-99"]),
 ])
 def test_site_loop_flag_errors(flags, rate, fragments):
-    from telecath.cli.site import tuning_from_args
+    from telecath.cli.loop_flags import tuning_from_args
 
     with pytest.raises(UserError) as err:
         tuning_from_args(_site_args(*flags, command="follower"), rate)
