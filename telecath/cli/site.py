@@ -194,6 +194,8 @@ def _start_dashboard(session: str, transport):
     if not endpoints:
         raise UserError("--dashboard needs --listen or --connect so the dashboard can reach this site")
     argv = [sys.executable, "-m", "telecath.cli", "dashboard", "--session", session, "--screen"]
+    if transport.config_file:  # a deployment's TLS files: the dashboard reads as this site's identity
+        argv += ["--config", transport.config_file, "--mode", "client" if not transport.listen else "peer"]
     for ep in endpoints:
         argv += ["--connect", ep]
     return subprocess.Popen(argv)

@@ -67,9 +67,9 @@ def identity_session(config: Path, **overrides):
         session.close()
 
 
-def secure_follower(deployment: Deployment, session: str, *flags: str) -> SiteProcess:
+def secure_follower(deployment: Deployment, session: str, *flags: str, summary: Path | None = None) -> SiteProcess:
     follower = SiteProcess("follower", "--session", session, "--config", str(deployment.config("follower", session)),
-                           "--headless", *flags)
+                           "--headless", *flags, summary=summary)
     follower.wait_ready(timeout=60.0)
     return follower
 
