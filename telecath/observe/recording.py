@@ -57,6 +57,7 @@ from telecath import __version__
 from telecath.core import keys
 from telecath.core.errors import UserError
 from telecath.core.messages import PROTOCOL_VERSION, STREAM_TYPES, decoder_for
+from telecath.observe.foxglove_mcap import KIND_FOXGLOVE, FoxgloveChannels
 from transport.link import STREAM_QOS
 
 KIND_SAMPLE = "sample"  # a publication on a stream key
@@ -186,7 +187,7 @@ class SessionRecorder:
                  compression: str = "zstd", overwrite: bool = True,
                  fsync_interval_s: float | None = DEFAULT_FSYNC_INTERVAL_S,
                  gap_threshold_s: float = DEFAULT_GAP_THRESHOLD_S,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, foxglove: bool = True):
         if not flush_interval_s > 0:
             raise UserError(f"flush interval must be > 0 s, got {flush_interval_s!r}")
         if status_interval_s < 0:
@@ -210,6 +211,8 @@ class SessionRecorder:
         self._last_fsync_at = 0.0  # clock() at the last fsync (set by start)
         self._last_flush_at = 0.0  # clock() at the last flush (set by start)
         self._compression = compression
+        self.foxglove = foxglove  # also write the Foxglove channels (telecath.observe.foxglove_mcap)
+        self._foxglove: FoxgloveChannels | None = None
         self._pending: deque = deque()
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -265,6 +268,8 @@ class SessionRecorder:
             "gap_threshold_s": repr(self.gap_threshold_s),
             "protocol_version": str(PROTOCOL_VERSION),
         })
+        if self.foxglove:
+            self._foxglove = FoxgloveChannels(self._writer, self.session_name)
         self._writer.flush()
         try:
             self._fsync()  # the header and metadata, and (below) the file's directory entry
@@ -322,7 +327,8 @@ class SessionRecorder:
     def stats(self) -> dict:
         return {"path": str(self.path), "messages": self.message_count, "channels": len(self.counts),
                 "dropped": self.dropped, "bytes": self.bytes_written, "synced_bytes": self.synced_bytes,
-                "fsyncs": self.fsyncs, "gaps": len(self.gaps), "per_channel": dict(self.counts)}
+                "fsyncs": self.fsyncs, "gaps": len(self.gaps), "per_channel": dict(self.counts),
+                "foxglove_messages": self._foxglove.messages if self._foxglove is not None else 0}
 
     # -- Zenoh callbacks: only append
 
@@ -432,6 +438,8 @@ class SessionRecorder:
             elif kind == KIND_LIVELINESS:
                 self._heard_liveliness(key, payload, log_ns)
             self._add(channel_id, key, payload, log_ns, publish_ns)
+            if self._foxglove is not None:
+                derive_foxglove(self._foxglove, kind, key, payload, log_ns)
 
     def _add(self, channel_id: int, key: str, payload: bytes, log_ns: int, publish_ns: int | None) -> None:
         sequence = self._sequence[channel_id] = self._sequence[channel_id] + 1
@@ -507,6 +515,14 @@ class SessionRecorder:
         self._sequence[channel_id] = 0
         self.counts[key] = 0
         return channel_id
+
+
+def derive_foxglove(channels: FoxgloveChannels, kind: str, key: str, payload: bytes, log_ns: int) -> None:
+    """Feed one recorded message to the Foxglove channels (samples and status replies; the rest has none)."""
+    if kind == KIND_SAMPLE:
+        channels.add_sample(key, payload, log_ns)
+    elif kind == KIND_STATUS:
+        channels.add_status(payload, log_ns)
 
 
 def _fsync_directory(directory: Path) -> None:
@@ -695,19 +711,33 @@ def _iso(ns: int) -> str:
 
 
 def repair(src: str | Path, dst: str | Path) -> dict:
-    """Rewrite a (possibly truncated) recording as a finished MCAP file; returns its :func:`summarize`."""
+    """Rewrite a (possibly truncated) recording as a finished MCAP file, its Foxglove channels derived afresh
+    from the received bytes; returns its :func:`summarize`."""
+    return _rewrite(src, dst, "--repair", "repaired")
+
+
+def convert_for_foxglove(src: str | Path, dst: str | Path) -> dict:
+    """A finished copy of any telecath recording (older ones without Foxglove channels too) with the
+    Foxglove channels derived from its received bytes (:mod:`telecath.observe.foxglove_mcap`)."""
+    return _rewrite(src, dst, "--to-foxglove", "converted for Foxglove")
+
+
+def _rewrite(src: str | Path, dst: str | Path, flag: str, note: str) -> dict:
     src, dst = Path(src), Path(dst)
     if src.resolve() == dst.resolve():
-        raise UserError("--repair: the output must be another file than the input")
+        raise UserError(f"{flag}: the output must be another file than the input")
     recording = read_recording(src)
     with open(dst, "wb") as f:
         writer = Writer(f)
-        writer.start(profile=PROFILE, library=f"telecath {__version__} (repaired)")
+        writer.start(profile=PROFILE, library=f"telecath {__version__} ({note})")
         channels: dict[str, int] = {}
         schemas: dict[str, int] = {}
         sequence: dict[int, int] = {}
         wrote_metadata = False
+        derived: FoxgloveChannels | None = None
         for message in recording:
+            if message.kind == KIND_FOXGLOVE:
+                continue  # derived afresh below, from the received bytes
             if not wrote_metadata:
                 for name, data in recording.info.metadata.items():
                     writer.add_metadata(name, data)
@@ -728,6 +758,10 @@ def repair(src: str | Path, dst: str | Path) -> dict:
             sequence[channel_id] += 1
             writer.add_message(channel_id, log_time=message.log_time_ns, data=message.data,
                                publish_time=message.publish_time_ns, sequence=sequence[channel_id] & 0xFFFFFFFF)
+            if derived is None:
+                session = recording.info.metadata.get(RECORDING_METADATA, {}).get("session")
+                derived = FoxgloveChannels(writer, session or TopicInfo.of(message.topic).session)
+            derive_foxglove(derived, message.kind, message.topic, message.data, message.log_time_ns)
         if not wrote_metadata:
             for name, data in recording.info.metadata.items():
                 writer.add_metadata(name, data)
@@ -808,6 +842,7 @@ def publish_recording(zenoh_session, path: str | Path, target_session: str | Non
 
 __all__ = [
     "SessionRecorder", "Recording", "RecordedMessage", "RecordingInfo", "read_recording", "summarize",
-    "decode_payload", "repair", "publish_recording", "live_sites", "retarget_key", "stream_schema",
+    "decode_payload", "repair", "convert_for_foxglove", "publish_recording", "live_sites", "retarget_key",
+    "stream_schema",
     "KIND_SAMPLE", "KIND_STATUS", "KIND_LIVELINESS", "KIND_GAP", "gap_topic",
 ]

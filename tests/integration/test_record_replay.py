@@ -27,6 +27,7 @@ from mcap.reader import NonSeekingReader, make_reader
 from telecath.core.errors import UserError
 from telecath.core.joints import Joints
 from telecath.core.messages import MasterCommand, decoder_for, encode
+from telecath.observe.foxglove_mcap import KIND_FOXGLOVE
 from telecath.observe.recording import (
     KIND_GAP,
     KIND_LIVELINESS,
@@ -195,7 +196,9 @@ def test_sigterm_finishes_the_file_for_seeking_readers(sites, tmp_path):
     recording = read_recording(path)
     messages = list(recording)
     assert recording.info.complete and not recording.info.truncated
-    assert stats["messages"] == len(messages) >= 1000
+    # the recorder counts what it received; the file also holds the channels derived for Foxglove
+    assert stats["messages"] == len([m for m in messages if m.kind != KIND_FOXGLOVE]) >= 1000
+    assert stats["foxglove_messages"] == len([m for m in messages if m.kind == KIND_FOXGLOVE]) > 0
     with open(path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()

@@ -32,6 +32,7 @@ from telecath.core.messages import (
     encode,
 )
 from telecath.cli.record import parse_fsync_interval
+from telecath.observe.foxglove_mcap import KIND_FOXGLOVE
 from telecath.observe.recording import (
     KIND_GAP,
     KIND_LIVELINESS,
@@ -151,7 +152,7 @@ def test_round_trip_keeps_every_payload_with_channels_schemas_and_times(recorded
         recorded_payloads = [m.data for m in got if m.topic == stream_key]
         assert recorded_payloads == [p for k, p in messages if k == stream_key]
     by_kind = {m.kind for m in got}
-    assert by_kind == {KIND_SAMPLE, KIND_LIVELINESS, KIND_STATUS}
+    assert by_kind == {KIND_SAMPLE, KIND_LIVELINESS, KIND_STATUS, KIND_FOXGLOVE}  # + channels derived for Foxglove
     alive = [json.loads(m.data) for m in got if m.kind == KIND_LIVELINESS]
     assert [a["alive"] for a in alive] == [True, False]
     statuses = [json.loads(m.data) for m in got if m.kind == KIND_STATUS]
@@ -230,7 +231,7 @@ def test_a_live_file_after_flush_holds_everything_published_before_it(zenoh_pair
         snapshot = tmp_path / "snapshot.mcap"
         snapshot.write_bytes(path.read_bytes())
         recording = read_recording(snapshot)
-        got = [(m.topic, m.data) for m in recording if not m.topic.endswith("/probe")]
+        got = [(m.topic, m.data) for m in recording if not m.topic.endswith("/probe") and m.kind != KIND_FOXGLOVE]
         assert got == messages
         assert not recording.info.complete
         # The generic streaming reader reads it too, ending with EndOfFile where the footer would be.
@@ -238,8 +239,8 @@ def test_a_live_file_after_flush_holds_everything_published_before_it(zenoh_pair
             generic = []
             with pytest.raises(EndOfFile):
                 for _, channel, message in NonSeekingReader(f).iter_messages(log_time_order=False):
-                    generic.append((channel.topic, message.data))
-        assert [g for g in generic if not g[0].endswith("/probe")] == messages
+                    generic.append((channel.topic, message.data, channel.metadata.get("kind")))
+        assert [g[:2] for g in generic if not g[0].endswith("/probe") and g[2] != KIND_FOXGLOVE] == messages
         # Repair makes a finished file that seeking readers index.
         repaired = tmp_path / "repaired.mcap"
         summary = repair(snapshot, repaired)
@@ -247,7 +248,8 @@ def test_a_live_file_after_flush_holds_everything_published_before_it(zenoh_pair
         with open(repaired, "rb") as f:
             reader = make_reader(f)
             assert reader.get_summary().statistics.message_count == len(generic)
-            assert [(c.topic, m.data) for _, c, m in reader.iter_messages(log_time_order=False)] == generic
+            assert [(c.topic, m.data, c.metadata.get("kind"))  # the Foxglove channels derived afresh, identical
+                    for _, c, m in reader.iter_messages(log_time_order=False)] == generic
 
 
 class _ReadOnlySpy:
@@ -513,7 +515,7 @@ def test_fsync_never_makes_no_fsync_call(zenoh_pair, tmp_path, monkeypatch):
         assert rec.flush()
     assert spy.sizes == [] and spy.other == 0 and rec.fsyncs == 0 and rec.synced_bytes == 0
     recording = read_recording(path)
-    assert len(list(recording)) == 1 and recording.info.metadata["telecath.observe.recording"][
+    assert len([m for m in recording if m.kind != KIND_FOXGLOVE]) == 1 and recording.info.metadata["telecath.observe.recording"][
         "fsync_interval_s"] == "never"
 
 
