@@ -242,14 +242,22 @@ SIM_START = (1.0, -3.0, 0.0, 0.5, -2.0)  # where the simulated mechanism powers 
 
 def add_arguments(parser) -> None:
     g = parser.add_argument_group("follower mechanism")
-    g.add_argument("--follower-device", choices=DEVICE_KINDS, default="mechanism",
+    g.add_argument("--follower-device", type=_device_kind, default="mechanism",
+                   metavar="{mechanism,lag,serial:PATH[,baud=N]}",
                    help="mechanism: handler + grip-insert-release feeder behind the sequencer (simulated board); "
-                        "lag: first-order lag per joint (default mechanism)")
+                        "lag: first-order lag per joint; serial:PATH: the mechanism on a real or emulated board "
+                        "(docs/serial.md) (default mechanism)")
     g.add_argument("--stroke-mm", metavar="MM",
                    help=f"feeder cart stroke (default {PAPER_STROKE_MM:g} = 137.8 mm rack - 35 mm cart)")
     g.add_argument("--cart-mm-per-rev", metavar="MM",
                    help="cart travel per pinion revolution (default 34.56: 22 teeth, module 0.5; the paper's table "
                         "says 1.86, see docs/follower.md); speed limits drop to what the cart can follow")
+
+
+def _device_kind(text: str) -> str:
+    if text in DEVICE_KINDS or text.startswith("serial:"):
+        return text
+    raise UserError(f"--follower-device: expected mechanism, lag or serial:PATH[,baud=N], got {text!r}")
 
 
 def _positive(text: str | None, flag: str) -> float | None:

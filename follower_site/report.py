@@ -8,7 +8,7 @@ import msgspec
 from follower_site.core import FollowerCore
 from follower_site.device import FollowerDevice, MechanismReporting
 from telecath.core.status import (FeederStatus, FeederTotals, FollowerStatus, FollowerSummary, NamedForces, NamedJoints,
-                                  TipStatus)
+                                  TipStatus, device_link_status)
 
 
 def follower_status(session: str, now: float, core: FollowerCore, device: FollowerDevice,
@@ -25,7 +25,8 @@ def follower_status(session: str, now: float, core: FollowerCore, device: Follow
         holds=core.holds, faults=list(core.faults), dropped=dict(core.gate.drops), accepted=core.gate.accepted,
         tracking_error_rms=core.tracking_error_rms(),
         feeder=FeederStatus(**mechanism.feeder_status()) if mechanism is not None else None,
-        tip=TipStatus(**catheter.status()) if catheter is not None else None)
+        tip=TipStatus(**catheter.status()) if catheter is not None else None,
+        device_link=device_link_status(device, now))
 
 
 def follower_summary(status: FollowerStatus, core: FollowerCore, device: FollowerDevice, catheter=None,

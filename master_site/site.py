@@ -21,7 +21,8 @@ from telecath.core import keys
 from telecath.core.joints import Joints
 from telecath.core.loop import LoopTimer, Periodic, StopFlag, run_fixed_rate
 from telecath.core.messages import Feedback
-from telecath.core.status import EngageEvent, LoopStatus, MasterStatus, MasterSummary, NamedForces, NamedJoints
+from telecath.core.status import (EngageEvent, LoopStatus, MasterStatus, MasterSummary, NamedForces, NamedJoints,
+                                  device_link_status)
 from transport.mailbox import Mailbox
 from transport.runtime import SiteRuntime, new_session_id
 
@@ -139,7 +140,7 @@ class MasterSite:
             follower_mode=fb.mode.value if fb is not None else None,
             force=NamedForces.of(fb.force) if fb is not None else None,
             feedback_age_s=round(now - latest[1], 4) if latest is not None else None, seq=core.seq,
-            dropped=dict(core.dropped), alarms=list(core.alarms))
+            dropped=dict(core.dropped), alarms=list(core.alarms), device_link=device_link_status(self.device, now))
 
     def summary(self) -> MasterSummary:
         self.rt.live = self.snapshot(self.rt.clock())

@@ -21,6 +21,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "master": ("telecath.cli.site", "run the master site alone (two-machine use)"),
     "follower": ("telecath.cli.site", "run the follower site alone (two-machine use)"),
     "router": ("telecath.cli.router", "run a Zenoh router for two-machine deployments"),
+    "board-emulator": ("telecath.cli.board_emulator", "a simulated follower or master board on a pseudo-terminal, "
+                                                     "speaking the serial protocol (docs/serial.md)"),
     "deploy": ("telecath.cli.deploy", "make and check a secure deployment: CA, certificates, Zenoh configs with mTLS + ACL"),
     "dashboard": ("telecath.cli.dashboard", "watch a session live, read-only, from any machine on the Zenoh network"),
     "experiment": ("telecath.cli.experiment", "haptic experiments over Zenoh with both sites simulated (contact)"),

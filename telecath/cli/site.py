@@ -57,6 +57,10 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
                             help="--scenario: the follower's speed limits to time it against (default: JointLimits)")
         parser.add_argument("--scale", default="1,1,1", metavar="T,R,B",
                             help="follower = scale × master per DOF (default 1,1,1)")
+        parser.add_argument("--master-device", default="sim", metavar="{sim,keyboard,serial:PATH[,baud=N]}",
+                            help="sim: the scripted operator (or --hand); keyboard: drive the handle from this "
+                                 "terminal's keys; serial:PATH: the handle's board, real or emulated (docs/serial.md) "
+                                 "(default sim)")
         parser.add_argument("--record-steps", action="store_true", help=argparse.SUPPRESS)
         parser.add_argument("--session-id", help=argparse.SUPPRESS)
     else:
@@ -85,6 +89,22 @@ def _parse_scale(text: str, flag: str = "--scale"):
     if len(values) != 3 or not all(v > 0 for v in values):
         raise UserError(f"{flag}: expected three positive numbers T,R,B, got {text!r}")
     return Joints.of(values)
+
+
+def _master_device(text: str, simulated):
+    """``--master-device``: the simulated handle, the keyboard, or a serial board."""
+    if text == "sim":
+        return simulated
+    if text == "keyboard":
+        # start-up: the keyboard and serial devices load only when asked for
+        from master_site.keyboard_device import KeyboardMasterDevice
+
+        return KeyboardMasterDevice.from_terminal()
+    if text.startswith("serial:"):
+        from master_site.serial_device import device_from_spec
+
+        return device_from_spec(text)
+    raise UserError(f"--master-device: expected sim, keyboard or serial:PATH[,baud=N], got {text!r}")
 
 
 def _master_motion(args: argparse.Namespace):
@@ -129,11 +149,12 @@ def _run_site(args: argparse.Namespace, site: str, session: str, rate: float, du
                               record_step_times=args.record_steps)
         device = ScriptedMasterDevice(_master_motion(args))
         config, device = haptic_setup.master_parts(args, config, device)
+        device = _master_device(args.master_device, device)
         runtime = SiteRuntime("master", session, transport, profile)
         node = MasterSite(runtime, device, config, session_id=args.session_id)
     else:
         # start-up: the follower's own site (numpy), not loaded by `telecath master`
-        from follower_site import catheter_sim, mechanism_device
+        from follower_site import catheter_sim, mechanism_device, serial_device
         from follower_site.core import FollowerCoreConfig
         from follower_site.safety import SafetyConfig
         from follower_site.site import FollowerConfig, FollowerSite
@@ -142,11 +163,12 @@ def _run_site(args: argparse.Namespace, site: str, session: str, rate: float, du
         if watchdog <= 0:
             raise UserError("--watchdog: must be > 0")
         max_age = parse_duration(args.max_age, "--max-age") if args.max_age else watchdog
-        safety = SafetyConfig(watchdog_s=watchdog, max_age_s=max_age, limits=mechanism_device.follower_limits(args))
+        safety = SafetyConfig(watchdog_s=watchdog, max_age_s=max_age, limits=serial_device.serial_limits(args))
         config = FollowerConfig(rate_hz=rate, core=FollowerCoreConfig(safety=safety),
                                 record_apply_times=args.record_apply)
         device = haptic_setup.follower_device(args, safety.limits)
         device = mechanism_device.device_from_args(args, safety.limits, device)  # homes the feeder
+        device = serial_device.device_from_args(args, safety.limits, device)  # --follower-device serial:PATH, homed
         haptics = haptic_setup.follower_haptics(args, device, rate)
         runtime = SiteRuntime("follower", session, transport, profile)
         node = FollowerSite(runtime, device, config, haptics=haptics, catheter=catheter_sim.from_args(args))

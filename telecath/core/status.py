@@ -99,6 +99,34 @@ class TipStatus(msgspec.Struct):
     rate_hz: float = 0.0
 
 
+class SerialLinkStatus(msgspec.Struct):
+    """A site's serial link to its board (transport/serial/port.py, docs/serial.md): what came and
+    went, what the decoder threw away and why, how often the port was lost and found again."""
+
+    port: str
+    board: str  # follower or master
+    connected: bool = False
+    connections: int = 0  # handshakes: 1 + reconnections
+    frames_rx: int = 0
+    frames_tx: int = 0
+    states: int = 0
+    lost_frames: int = 0  # gaps in the board's seq
+    crc_errors: int = 0
+    frame_errors: dict[str, int] = {}  # cobs, short, version, oversize
+    resyncs: int = 0  # frames thrown away (the decoder starts afresh at the next delimiter)
+    discarded_bytes: int = 0
+    unknown_type: int = 0
+    bad_length: int = 0
+    stale: int = 0  # spells without a state for longer than the link's timeout
+    disconnects: int = 0
+    reconnects: int = 0
+    write_errors: int = 0
+    writes_while_down: int = 0
+    responses_dropped: int = 0  # the bounded response queue overflowed
+    board_errors: dict[str, int] = {}  # Error reports from the board, by code name
+    state_age_ms: float | None = None
+
+
 class SiteStatus(msgspec.Struct, kw_only=True, tag_field="site"):
     """What every site reports: its mode (and since when, why), loop and link."""
 
@@ -113,6 +141,7 @@ class SiteStatus(msgspec.Struct, kw_only=True, tag_field="site"):
     rtt_ms: RttStatus = RttStatus()
     link_dropped: dict[str, int] = {}  # "<stream>:<reason>" -> count (decode errors, full mailboxes)
     status_version: int = STATUS_VERSION
+    device_link: SerialLinkStatus | None = None  # a device on a serial board (None: simulated in-process)
 
 
 class FollowerStatus(SiteStatus, tag="follower"):
@@ -187,6 +216,12 @@ class MasterSummary(MasterStatus, tag="master"):
     engage_events: list[EngageEvent] = []
     step_events: list[dict[str, float]] | None = None
     feedback_seen_at: list[tuple[int, float]] | None = None
+
+
+def device_link_status(device, now: float) -> SerialLinkStatus | None:
+    """The serial link counters of a device that has one (``link_status(now)``), else None."""
+    link_status = getattr(device, "link_status", None)
+    return link_status(now) if link_status is not None else None
 
 
 AnyStatus = MasterStatus | FollowerStatus

@@ -83,3 +83,25 @@ def test_oversize_runs_are_skipped_to_the_next_delimiter(length, sent):
     assert decoder.errors["oversize"] == 1
     assert len(found) == len(sent)
     assert decoder.buffered == 0
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.one_of(st.binary(max_size=120), st.sampled_from(VALID)), max_size=20))
+def test_the_driver_link_never_raises_and_counts_what_it_threw_away(chunks):
+    from transport.serial.messages import BoardKind, FollowerState
+    from transport.serial.port import PortSpec, SerialLink
+
+    link = SerialLink(PortSpec("/nonexistent/telecath-fuzz"), BoardKind.FOLLOWER, "--follower-device", FollowerState)
+    try:
+        link.connected = True  # as after a handshake: states are kept
+        for chunk in [*chunks, b"\x00"]:
+            link.ingest(chunk, 1.0)
+        status = link.status(1.0)
+        assert status.frames_rx + status.resyncs == _segments(b"".join(chunks) + b"\x00")
+        assert status.unknown_type + status.bad_length + status.states <= status.frames_rx
+        assert status.resyncs == status.crc_errors + sum(status.frame_errors.values())
+        latest = link.latest()
+        if latest is not None:
+            assert isinstance(latest[0], FollowerState)
+    finally:
+        link.close()

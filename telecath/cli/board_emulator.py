@@ -1,0 +1,122 @@
+"""``telecath board-emulator``: a simulated board behind a pseudo-terminal, speaking the serial
+protocol (docs/serial.md), so a site's serial driver can be run without hardware:
+
+    telecath board-emulator --board follower --port /tmp/follower.tty &
+    telecath follower --follower-device serial:/tmp/follower.tty ...
+
+It prints one JSON line ``{"event": "ready", "path": ..., "port": ...}`` on stdout (then
+``stalled``, ``resumed``, ``unplugged``, ``replugged`` as they happen) and runs until Ctrl-C or
+``--duration``. Faults count from the host's first frame: ``--stall 200ms@5s`` freezes the board,
+``--unplug 8s@10s`` pulls the port for 8 s (the board loses power: it comes back un-homed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+
+from telecath.core.errors import UserError
+from telecath.core.units import parse_duration, parse_float
+
+BOARDS = ("follower", "master")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--board", required=True, choices=BOARDS, help="which board to emulate")
+    parser.add_argument("--pty", action="store_true", default=True,
+                        help="serve on a new pseudo-terminal (the default and, for now, the only line)")
+    parser.add_argument("--port", metavar="PATH",
+                        help="a stable path (symlink) to the pseudo-terminal, kept across --unplug (default: print "
+                             "the /dev/pts path only)")
+    parser.add_argument("--rate", default="1000", metavar="HZ", help="board tick and state rate (default 1000)")
+    parser.add_argument("--duration", metavar="SECONDS", help="stop after this long (default: until Ctrl-C)")
+    g = parser.add_argument_group("faults (both directions; times from the host's first frame)")
+    g.add_argument("--corrupt", default="0", metavar="BER", help="flip each bit with this probability (e.g. 1e-4)")
+    g.add_argument("--drop-bytes", default="0", metavar="P", help="lose each byte with this probability (e.g. 1e-4)")
+    g.add_argument("--stall", metavar="DURATION@TIME", help="freeze the board for DURATION at TIME (e.g. 200ms@5s)")
+    g.add_argument("--unplug", metavar="DURATION[@TIME]",
+                   help="pull the port for DURATION at TIME (default at 5 s; e.g. 8s); needs --port")
+    g.add_argument("--seed", default="0", metavar="N", help="seed of the bit errors and byte loss (default 0)")
+    f = parser.add_argument_group("follower board")
+    f.add_argument("--stroke-mm", metavar="MM", help="feeder cart stroke: must match the follower site's")
+    f.add_argument("--cart-mm-per-rev", metavar="MM", help="cart travel per pinion revolution: must match the site's")
+    m = parser.add_argument_group("master board")
+    m.add_argument("--operator", default="sweep", metavar="NAME", help="scripted operator moving the handle (default sweep)")
+    m.add_argument("--hand", choices=("contact",),
+                   help="the physical master (inertia, friction, motors) held by an impedance hand instead")
+    m.add_argument("--contact-at", default="10", metavar="MM", help="--hand contact: distance to the wall (default 10)")
+
+
+def _faults(args):
+    from transport.serial.pty_board import LineFaults, Spell
+
+    stall = None
+    if args.stall:
+        if "@" not in args.stall:
+            raise UserError(f"--stall: expected DURATION@TIME, e.g. 200ms@5s, got {args.stall!r}")
+        stall = Spell.parse(args.stall, "--stall")
+    unplug = Spell.parse(args.unplug, "--unplug") if args.unplug else None
+    if unplug is not None and not args.port:
+        raise UserError("--unplug: needs --port PATH, so the host finds the board again behind the same path")
+    try:
+        seed = int(args.seed)
+    except ValueError:
+        raise UserError(f"--seed: expected a whole number, got {args.seed!r}") from None
+    return LineFaults(corrupt=parse_float(args.corrupt, "--corrupt", 0.0, 0.999),
+                      drop_bytes=parse_float(args.drop_bytes, "--drop-bytes", 0.0, 0.999),
+                      stall=stall, unplug=unplug, seed=seed)
+
+
+def _model(args, rate_hz: float):
+    if args.board == "follower":
+        # start-up: each board loads only its own site package
+        from dataclasses import replace
+
+        from follower_site.board_emulator import FollowerBoard
+        from follower_site.mechanism_device import SIM_START, config_from_args
+
+        config = replace(config_from_args(args).mcu_config(), rate_hz=rate_hz)
+        return FollowerBoard(config, initial=SIM_START)
+    from master_site.board_emulator import MasterBoard
+    from master_site.haptic_device import HapticMasterDevice
+    from master_site.sim_device import ScriptedMasterDevice
+    from sim.operator import ContactScript, ImpedanceOperator
+    from sim.scripted import motion_by_name
+    from sim.tissue import parse_wall_position
+
+    if args.hand == "contact":
+        wall = parse_wall_position(args.contact_at, "--contact-at")
+        return MasterBoard(lambda: HapticMasterDevice(ImpedanceOperator(ContactScript(wall_mm=wall))), rate_hz)
+    motion = motion_by_name(args.operator)
+    return MasterBoard(lambda: ScriptedMasterDevice(motion), rate_hz)
+
+
+def _event(name: str, **fields) -> None:
+    print(json.dumps({"event": name, **fields}), flush=True)
+    if name == "ready":
+        print(f"telecath board-emulator: {fields['board']} board on {fields['port']}; Ctrl-C to stop", file=sys.stderr)
+
+
+def run(args: argparse.Namespace) -> int:
+    from transport.serial.pty_board import BoardRuntime, PtyLine
+
+    rate = parse_float(args.rate, "--rate", 1.0, 20000.0, unit="Hz")
+    duration = parse_duration(args.duration, "--duration") if args.duration else None
+    faults = _faults(args)
+    model = _model(args, rate)
+    stop = threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, lambda *_: stop.set())
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    runtime = BoardRuntime(model, PtyLine(args.port), faults, on_event=_event)
+    try:
+        runtime.run(stop, duration)
+    except FileExistsError as exc:
+        raise UserError(f"--port {args.port}: {exc}") from None
+    _event("stopped", frames_rx=runtime.frames_rx, frames_tx=runtime.frames_tx, errors_sent=runtime.errors_sent,
+           flipped_bits=runtime.rx_faults.flipped_bits + runtime.tx_faults.flipped_bits,
+           dropped_bytes=runtime.rx_faults.dropped_bytes + runtime.tx_faults.dropped_bytes)
+    return 0

@@ -1,0 +1,96 @@
+"""The master's serial driver against the emulated Mega on a pseudo-terminal."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from master_site.board_emulator import MasterBoard
+from master_site.serial_device import EXPECTED_COUNT_SIZE, MOTOR_TORQUE_LIMIT, device_from_spec
+from telecath.core.errors import UserError
+from telecath.core.joints import Forces, Joints
+from tests.serial._support import emulated, wait_until
+
+
+class HandHeldHandle:
+    """A handle the test moves by hand: position, pedal; it records the force it was given."""
+
+    def __init__(self):
+        self.q = Joints.ZERO
+        self.pedal = True
+        self.force = Forces.ZERO
+
+    def measured_js(self):
+        return self.q
+
+    def measured_jv(self):
+        return Joints.ZERO
+
+    def pedal_pressed(self):
+        return self.pedal
+
+    def servo_jf(self, force):
+        self.force = force
+
+    def update(self, now):
+        pass
+
+    def close(self):
+        pass
+
+
+def test_reads_the_handle_and_renders_torque(tmp_path):
+    hand = HandHeldHandle()
+    with emulated(MasterBoard(lambda: hand), tmp_path) as (runtime, path, _):
+        device = device_from_spec(f"serial:{path}")
+        try:
+            hand.q = Joints(10.0, -30.0, 15.0)
+            assert wait_until(lambda: abs(device.measured_js().T_mm - 10.0) < EXPECTED_COUNT_SIZE[0], 5.0,
+                              lambda: device.update(time.monotonic()))
+            q = device.measured_js()
+            assert abs(q.R_deg + 30.0) <= EXPECTED_COUNT_SIZE[1] and abs(q.B_deg - 15.0) <= EXPECTED_COUNT_SIZE[2]
+            assert device.pedal_pressed()
+            device.servo_jf(Forces(5.0, -200.0, 10.0))  # R beyond its motor: clipped at the stall torque
+            assert wait_until(lambda: abs(hand.force.T_n - 5.0) < 0.01, 5.0)
+            assert hand.force.R_mnm == pytest.approx(-MOTOR_TORQUE_LIMIT[1], rel=1e-3)
+            assert hand.force.B_mnm == pytest.approx(10.0, abs=MOTOR_TORQUE_LIMIT[2] / 1e4 + 1e-9)
+            assert device.link_status(time.monotonic()).crc_errors == 0
+        finally:
+            device.close()
+        assert wait_until(lambda: hand.force == Forces.ZERO, 5.0)  # closing lets the motors go slack
+
+
+def test_wrong_board_is_a_one_line_error(tmp_path):
+    from follower_site.board_emulator import FollowerBoard
+
+    with emulated(FollowerBoard(), tmp_path) as (_, path, _):
+        with pytest.raises(UserError, match="follower board, not a master board"):
+            device_from_spec(f"serial:{path}")
+
+
+def test_unplug_releases_the_pedal_and_a_new_engage_needs_a_fresh_press(tmp_path):
+    hand = HandHeldHandle()
+    board = MasterBoard(lambda: hand)
+    with emulated(board, tmp_path) as (runtime, path, _):
+        device = device_from_spec(f"serial:{path}")
+        step = lambda: device.update(time.monotonic())  # noqa: E731
+        try:
+            assert wait_until(device.pedal_pressed, 5.0, step)
+            t_unplug = time.monotonic()
+            runtime.unplug(0.8)
+            assert wait_until(lambda: not device.pedal_pressed(), 5.0, step)
+            assert time.monotonic() - t_unplug < 0.1 + 1.0  # within the watchdog, with room for a loaded machine
+            assert wait_until(lambda: device.link.connection == 2, 20.0, step)
+            assert wait_until(lambda: device.link_status(time.monotonic()).state_age_ms is not None, 5.0, step)
+            deadline = time.monotonic() + 0.3
+            while time.monotonic() < deadline:  # the pedal is still held down: not a new engage
+                step()
+                assert not device.pedal_pressed()
+            hand.pedal = False
+            assert wait_until(lambda: device._pedal is False, 5.0, step)
+            hand.pedal = True
+            assert wait_until(device.pedal_pressed, 5.0, step)
+            assert board.power_cycles == 1
+        finally:
+            device.close()

@@ -1,0 +1,284 @@
+"""A board emulator's side of the line: a pseudo-terminal, the protocol's framing, a fixed-rate
+board loop and faults on demand (bit errors, lost bytes, a stall, an unplug).
+
+The board model (``follower_site.board_emulator``, ``master_site.board_emulator``) answers
+messages and produces its state each tick; this module only moves bytes. The host side opens the
+pty's slave path (or the stable ``link`` symlink to it) with the same driver it uses for a real
+board. An unplug closes the pty (the host's reads fail with EIO, as with a USB board pulled out),
+power-cycles the board model, and after the outage opens a new pty behind the same link path.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import re
+import select
+import threading
+import time
+import tty
+from dataclasses import dataclass
+from typing import Callable, Protocol
+
+import numpy as np
+
+from telecath.core.errors import UserError
+from telecath.core.units import parse_duration
+from transport.serial.framing import FrameDecoder
+from transport.serial.messages import BoardKind, Error, ErrorCode, Message, MessageError, decode_message, encode_message
+
+DEFAULT_UNPLUG_AT_S = 5.0
+_FRAME_ERROR_CODES = {"crc": ErrorCode.BAD_CRC, "cobs": ErrorCode.BAD_FRAME, "short": ErrorCode.BAD_FRAME,
+                      "oversize": ErrorCode.BAD_FRAME, "version": ErrorCode.BAD_VERSION}
+_MESSAGE_ERROR_CODES = {"unknown_type": ErrorCode.UNKNOWN_TYPE, "bad_length": ErrorCode.BAD_LENGTH}
+_SPELL = re.compile(r"^(?P<length>[^@]+)(@(?P<at>.+))?$")
+
+
+class BoardModel(Protocol):
+    """What the line runtime needs of an emulated board."""
+
+    kind: BoardKind
+    rate_hz: float
+
+    def handle(self, message: Message, seq: int, now: float) -> list[Message]:
+        """Apply one message from the host (board clock ``now``, s); the replies to send."""
+
+    def tick(self, now: float) -> Message:
+        """Advance to ``now`` and return the state to send."""
+
+    def host_connected(self, now: float) -> None:
+        """The first frame from a host since power-on arrived."""
+
+    def reset(self) -> None:
+        """Power cycle: the board restarts (un-homed, encoders at zero); the plant stays where it is."""
+
+
+@dataclass(frozen=True)
+class Spell:
+    """A fault lasting ``length_s`` that starts ``at_s`` after the host's first frame."""
+
+    length_s: float
+    at_s: float
+
+    @classmethod
+    def parse(cls, text: str, flag: str, default_at_s: float = DEFAULT_UNPLUG_AT_S) -> "Spell":
+        match = _SPELL.match(text.strip())
+        if not match:
+            raise UserError(f"{flag}: expected DURATION[@TIME], e.g. 200ms@5s, got {text!r}")
+        length = parse_duration(match.group("length"), flag)
+        at = parse_duration(match.group("at"), flag) if match.group("at") else default_at_s
+        if length <= 0:
+            raise UserError(f"{flag}: the duration must be > 0, got {text!r}")
+        return cls(length, at)
+
+
+@dataclass(frozen=True)
+class LineFaults:
+    """Faults on the line, both directions: bit error rate (per bit), byte loss (per byte)."""
+
+    corrupt: float = 0.0
+    drop_bytes: float = 0.0
+    stall: Spell | None = None  # the board freezes: reads and sends nothing
+    unplug: Spell | None = None  # the port vanishes and the board loses power
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("corrupt", "drop_bytes"):
+            value = getattr(self, name)
+            if not 0.0 <= value < 1.0:
+                raise UserError(f"--{name.replace('_', '-')}: a probability in [0, 1), got {value!r}")
+
+
+class LineImpairment:
+    """Bit flips and lost bytes, seeded; counts what it did."""
+
+    def __init__(self, faults: LineFaults, stream: int):
+        self.faults = faults
+        self._rng = np.random.default_rng([faults.seed, stream])
+        self.flipped_bits = 0
+        self.dropped_bytes = 0
+
+    def apply(self, data: bytes) -> bytes:
+        f = self.faults
+        if not data or (f.corrupt == 0.0 and f.drop_bytes == 0.0):
+            return data
+        buf = np.frombuffer(data, dtype=np.uint8).copy()
+        if f.corrupt > 0.0:
+            flips = self._rng.random(buf.size * 8) < f.corrupt
+            if flips.any():
+                self.flipped_bits += int(flips.sum())
+                buf ^= np.packbits(flips, bitorder="little")
+        if f.drop_bytes > 0.0:
+            keep = self._rng.random(buf.size) >= f.drop_bytes
+            self.dropped_bytes += int(buf.size - keep.sum())
+            buf = buf[keep]
+        return buf.tobytes()
+
+
+class PtyLine:
+    """A pseudo-terminal in raw mode: the board holds the master side; ``path`` is the slave a host
+    opens, ``link`` (optional) a symlink to it that survives an unplug."""
+
+    def __init__(self, link: str | None = None):
+        self.link = link
+        self.master: int | None = None
+        self._slave: int | None = None
+        self.path = ""
+        self.tx_overflow_bytes = 0  # nobody reading: the pty's buffer was full
+
+    def open(self) -> str:
+        master, slave = os.openpty()
+        tty.setraw(slave)  # no echo, no line editing, no CR/LF translation: binary frames
+        os.set_blocking(master, False)
+        self.master, self._slave = master, slave  # the board keeps the slave open: no hang-up between hosts
+        self.path = os.ttyname(slave)
+        if self.link:
+            tmp = f"{self.link}.tmp{os.getpid()}"
+            if os.path.lexists(tmp):
+                os.unlink(tmp)
+            os.symlink(self.path, tmp)
+            os.replace(tmp, self.link)
+        return self.path
+
+    def close(self) -> None:
+        if self.link and os.path.islink(self.link):
+            os.unlink(self.link)
+        for fd in (self.master, self._slave):
+            if fd is not None:
+                os.close(fd)
+        self.master = self._slave = None
+
+    def read(self) -> bytes:
+        try:
+            return os.read(self.master, 4096)
+        except BlockingIOError:
+            return b""
+        except OSError as exc:
+            if exc.errno == errno.EIO:
+                return b""
+            raise
+
+    def write(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            try:
+                n = os.write(self.master, view)
+            except BlockingIOError:
+                self.tx_overflow_bytes += len(view)
+                return
+            view = view[n:]
+
+
+class BoardRuntime:
+    """The board loop: read and answer frames, tick the model at its rate, inject faults.
+
+    ``on_event(name, **fields)`` hears ready, unplugged, replugged, stalled, resumed."""
+
+    def __init__(self, model: BoardModel, line: PtyLine, faults: LineFaults = LineFaults(),
+                 on_event: Callable[..., None] | None = None, clock=time.monotonic):
+        self.model, self.line, self.faults = model, line, faults
+        self.on_event = on_event or (lambda name, **fields: None)
+        self.clock = clock
+        self.rx_faults, self.tx_faults = LineImpairment(faults, 1), LineImpairment(faults, 2)
+        self.decoder = FrameDecoder()
+        self._seq = 0
+        self._t0 = clock()
+        self._host_since: float | None = None  # board time of the host's first frame since power-on
+        self._host_first: float | None = None  # the first ever (fault schedules count from it)
+        self.frames_rx = self.frames_tx = 0
+        self.errors_sent = 0
+        self._stall_done = self._unplug_done = False
+        self._unplug_request: float | None = None
+
+    def board_time(self) -> float:
+        return self.clock() - self._t0
+
+    def unplug(self, length_s: float) -> None:
+        """Unplug now for ``length_s`` (from another thread: the loop does it at its next turn)."""
+        self._unplug_request = length_s
+
+    def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
+        path = self.line.open()
+        self.on_event("ready", board=self.model.kind.name.lower(), path=path, port=self.line.link or path)
+        period = 1.0 / self.model.rate_hz
+        next_tick = self.clock()
+        end = None if duration_s is None else self.clock() + duration_s
+        try:
+            while not stop.is_set() and (end is None or self.clock() < end):
+                self._scheduled_faults(stop)
+                self._receive()
+                now = self.clock()
+                if now >= next_tick:
+                    self._send(self.model.tick(now - self._t0))
+                    next_tick += period
+                    if now - next_tick > 20 * period:  # far behind (a stall): no burst of catch-up ticks
+                        next_tick = now + period
+                wait = next_tick - self.clock()
+                if wait > 0:
+                    select.select([self.line.master], [], [], wait)
+        finally:
+            self.line.close()
+
+    # ------------------------------------------------------------------ bytes in and out
+    def _receive(self) -> None:
+        data = self.rx_faults.apply(self.line.read())
+        if not data:
+            return
+        before = dict(self.decoder.errors)
+        frames = self.decoder.feed(data)
+        for reason, n in self.decoder.errors.items():
+            for _ in range(n - before[reason]):
+                self._send(Error(request_seq=0, code=_FRAME_ERROR_CODES[reason]))
+        for frame in frames:
+            self.frames_rx += 1
+            now = self.board_time()
+            if self._host_since is None:
+                self._host_since = now
+                self._host_first = self._host_first if self._host_first is not None else self.clock()
+                self.model.host_connected(now)
+            try:
+                message = decode_message(frame)
+            except MessageError as exc:
+                self._send(Error(request_seq=frame.seq, code=_MESSAGE_ERROR_CODES[exc.reason],
+                                 offending_type=frame.type))
+                continue
+            for reply in self.model.handle(message, frame.seq, now):
+                self._send(reply)
+
+    def _send(self, message: Message) -> None:
+        self._seq = (self._seq + 1) & 0xFFFF
+        self.frames_tx += 1
+        self.errors_sent += isinstance(message, Error)
+        self.line.write(self.tx_faults.apply(encode_message(message, self._seq)))
+
+    # ------------------------------------------------------------------ stall and unplug
+    def _scheduled_faults(self, stop: threading.Event) -> None:
+        f = self.faults
+        if self._unplug_request is not None:
+            length, self._unplug_request = self._unplug_request, None
+            self._do_unplug(length, stop)
+        if self._host_first is None:
+            return
+        since = self.clock() - self._host_first
+        if f.stall is not None and not self._stall_done and since >= f.stall.at_s:
+            self._stall_done = True
+            self.on_event("stalled", length_s=f.stall.length_s)
+            stop.wait(f.stall.length_s)  # the board is frozen: neither reads nor sends
+            self.on_event("resumed")
+        if f.unplug is not None and not self._unplug_done and since >= f.unplug.at_s:
+            self._unplug_done = True
+            self._do_unplug(f.unplug.length_s, stop)
+
+    def _do_unplug(self, length_s: float, stop: threading.Event) -> None:
+        self.line.close()
+        self.model.reset()
+        self._host_since = None
+        self.decoder = FrameDecoder()
+        self.on_event("unplugged", length_s=length_s)
+        stop.wait(length_s)
+        self._t0 = self.clock()  # power-on again: the board clock restarts
+        path = self.line.open()
+        self.on_event("replugged", path=path, port=self.line.link or path)
+
+
+__all__ = ["BoardModel", "BoardRuntime", "LineFaults", "LineImpairment", "PtyLine", "Spell"]
