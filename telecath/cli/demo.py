@@ -9,6 +9,7 @@ injects process faults (``--fault kill-master@3s``), and merges their summaries.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import re
 import signal
@@ -74,6 +75,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stroke-mm", metavar="MM", help="follower feeder cart stroke (default 102.8 mm)")
     parser.add_argument("--port", type=int, help="follower listen port on 127.0.0.1 (default: a free one)")
     parser.add_argument("--keep-logs", metavar="DIR", help="keep the sites' logs and summaries in DIR")
+    parser.add_argument("--secure", action="store_true",
+                        help="run the sites through a local router over mutual TLS with access control, with a "
+                             "fresh deployment (telecath deploy init) in the log directory (docs/deployment.md)")
     add_rate_argument(parser)
     add_demo_loop_arguments(parser)
     add_impairment_arguments(parser)
@@ -104,13 +108,18 @@ def run(args: argparse.Namespace) -> int:
     observer = None
     t_fault: dict[str, float] = {}
     last_status: dict = {}
-    with SitePair(log_dir, shared, endpoint) as sites:
+    # start-up: the deployment (cryptography) loads only for --secure
+    secure = _secure_loopback(log_dir, session, port) if args.secure else None
+    endpoint = secure.endpoint if secure is not None else endpoint
+    with secure or contextlib.nullcontext(), SitePair(log_dir, shared, endpoint,
+                                                      links=secure.site_links() if secure else None) as sites:
         try:
             sites.start_follower("--watchdog", args.watchdog, "--summary", str(log_dir / "follower.json"),
                                  *(["--stroke-mm", args.stroke_mm] if args.stroke_mm else []), *loop_argv["follower"])
             sites.start_master("--duration", str(duration), "--operator", args.operator,
                                "--summary", str(log_dir / "master.json"), *loop_argv["master"])
-            observer = Observer(session, endpoint, query_timeout_s=0.3)
+            observer = Observer(session, endpoint, transport=secure.observer_transport() if secure else None,
+                                query_timeout_s=0.3)
             _watch(args, sites, observer, faults, t_fault, duration)
         finally:
             last_status = observer.latest if observer else {}
@@ -121,6 +130,8 @@ def run(args: argparse.Namespace) -> int:
     summary = _summarize(log_dir, last_status, t_fault, duration, profile.to_dict(), session, endpoint)
     for name, loop in loops.items():
         summary["sites"][name]["loop_tuning"] = loop
+    if secure is not None:  # certificate common name -> links it opened to the router
+        summary["identities"] = secure.router.connected()
     if not args.json:
         _print_human(summary)
     else:
@@ -259,6 +270,12 @@ def _summarize(log_dir: Path, last_status: dict[str, AnyStatus], t_fault: dict, 
     })
 
 
+def _secure_loopback(log_dir: Path, session: str, port: int):
+    from transport.deployment.local_router import SecureLoopback
+
+    return SecureLoopback(log_dir / "deployment", session, port)
+
+
 def _print_human(summary: dict) -> None:
     console = Console()
     table = Table(title=f"telecath demo — session {summary['session']}", show_header=True)
@@ -285,6 +302,9 @@ def _print_human(summary: dict) -> None:
     if summary["hold_latency_ms"] is not None:
         table.add_row("HOLD latency", f"{summary['hold_latency_ms']} ms after the fault")
     table.add_row("dropped", json.dumps(summary["dropped"]) or "none")
+    if "identities" in summary:
+        table.add_row("secure link", f"mutual TLS + ACL via {summary['endpoint']}; connected: "
+                                     + (", ".join(summary["identities"]) or "nobody"))
     console.print(table)
 
 

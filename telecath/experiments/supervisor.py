@@ -92,24 +92,27 @@ class SitePair:
     stopped (SIGTERM, then SIGKILL) when the ``with`` block ends, whatever happened.
 
     ``shared``: flags both sites get (session, rate, impairment); the follower listens on
-    ``endpoint`` and the master connects to it."""
+    ``endpoint`` and the master connects to it, unless ``links`` gives each site's link flags
+    (``telecath demo --secure``: each its ``--config`` for the router)."""
 
-    def __init__(self, log_dir: Path, shared: list[str], endpoint: str, ready_timeout_s: float = READY_TIMEOUT_S):
+    def __init__(self, log_dir: Path, shared: list[str], endpoint: str, ready_timeout_s: float = READY_TIMEOUT_S,
+                 links: dict[str, list[str]] | None = None):
         self.log_dir = log_dir
         self.shared = list(shared)
         self.endpoint = endpoint
+        self.links = links or {"follower": ["--listen", endpoint], "master": ["--connect", endpoint]}
         self.ready_timeout_s = ready_timeout_s
         self.follower: SiteChild | None = None
         self.master: SiteChild | None = None
 
     def start_follower(self, *flags: str) -> SiteChild:
-        return self._start("follower", "--listen", flags)
+        return self._start("follower", flags)
 
     def start_master(self, *flags: str) -> SiteChild:
-        return self._start("master", "--connect", flags)
+        return self._start("master", flags)
 
-    def _start(self, site: str, link_flag: str, flags) -> SiteChild:
-        child = SiteChild(site, [*SITE_COMMAND, site, "--events", *self.shared, link_flag, self.endpoint, *flags],
+    def _start(self, site: str, flags) -> SiteChild:
+        child = SiteChild(site, [*SITE_COMMAND, site, "--events", *self.shared, *self.links[site], *flags],
                           self.log_dir)
         setattr(self, site, child)  # stopped on exit even when it never became ready
         child.wait_ready(self.ready_timeout_s)
