@@ -25,6 +25,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
                                                      "speaking the serial protocol (docs/serial.md)"),
     "deploy": ("telecath.cli.deploy", "make and check a secure deployment: CA, certificates, Zenoh configs with mTLS + ACL"),
     "dashboard": ("telecath.cli.dashboard", "watch a session live, read-only, from any machine on the Zenoh network"),
+    "view": ("telecath.cli.view", "serve a session live to Foxglove: 3D catheter, tip paths, plots, modes (read-only)"),
     "experiment": ("telecath.cli.experiment", "haptic experiments over Zenoh with both sites simulated (contact)"),
     "characterize": ("telecath.cli.characterize", "identify catheter stiffness from loading data and simulate it"),
     "record": ("telecath.cli.record", "record every stream of a session to an MCAP file, read-only"),

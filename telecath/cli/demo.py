@@ -29,7 +29,8 @@ from telecath.core.errors import UserError
 from telecath.core.status import (AnyStatus, FollowerStatus, FollowerSummary, LoopStatus, MasterStatus, MasterSummary,
                                   RttStatus, load_summary)
 from telecath.core.units import parse_duration
-from telecath.experiments.supervisor import SitePair
+from telecath.cli.view import parse_port
+from telecath.experiments.supervisor import SITE_COMMAND, SiteChild, SitePair
 from telecath.observe.observer import Observer
 from transport.flags import (
     add_impairment_arguments,
@@ -75,6 +76,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stroke-mm", metavar="MM", help="follower feeder cart stroke (default 102.8 mm)")
     parser.add_argument("--port", type=int, help="follower listen port on 127.0.0.1 (default: a free one)")
     parser.add_argument("--keep-logs", metavar="DIR", help="keep the sites' logs and summaries in DIR")
+    parser.add_argument("--view", action="store_true",
+                        help="serve the run to Foxglove beside it (telecath view) on ws://127.0.0.1:--view-port")
+    parser.add_argument("--view-port", default="8765", metavar="PORT", help="--view: its WebSocket port (default 8765)")
     parser.add_argument("--secure", action="store_true",
                         help="run the sites through a local router over mutual TLS with access control, with a "
                              "fresh deployment (telecath deploy init) in the log directory (docs/deployment.md)")
@@ -101,11 +105,12 @@ def run(args: argparse.Namespace) -> int:
     if not 0 < port < 65536:
         raise UserError(f"--port: {port} is not a TCP port")
     endpoint = f"tcp/127.0.0.1:{port}"
+    view_port = parse_port(args.view_port, "--view-port") if args.view else None
     log_dir = Path(args.keep_logs) if args.keep_logs else Path(tempfile.mkdtemp(prefix="telecath-demo-"))
     log_dir.mkdir(parents=True, exist_ok=True)
 
     shared = ["--session", session, "--rate", str(rate), *impairment_argv(args)]
-    observer = None
+    observer = view = None
     t_fault: dict[str, float] = {}
     last_status: dict = {}
     # start-up: the deployment (cryptography) loads only for --secure
@@ -118,6 +123,9 @@ def run(args: argparse.Namespace) -> int:
                                  *(["--stroke-mm", args.stroke_mm] if args.stroke_mm else []), *loop_argv["follower"])
             sites.start_master("--duration", str(duration), "--operator", args.operator,
                                "--summary", str(log_dir / "master.json"), *loop_argv["master"])
+            if view_port is not None:
+                view = _start_view(session, view_port, log_dir, ["--config", str(secure.config("observer"))]
+                                   if secure is not None else ["--connect", endpoint])
             observer = Observer(session, endpoint, transport=secure.observer_transport() if secure else None,
                                 query_timeout_s=0.3)
             _watch(args, sites, observer, faults, t_fault, duration)
@@ -127,6 +135,8 @@ def run(args: argparse.Namespace) -> int:
                      for name, child in (("master", sites.master), ("follower", sites.follower))}
             if observer is not None:
                 observer.close()
+            if view is not None:
+                view.stop()
     summary = _summarize(log_dir, last_status, t_fault, duration, profile.to_dict(), session, endpoint)
     for name, loop in loops.items():
         summary["sites"][name]["loop_tuning"] = loop
@@ -182,6 +192,13 @@ def _watch(args: argparse.Namespace, sites: SitePair, observer, faults: list[Fau
         master.proc.kill()  # a frozen process cannot write its summary; its last status stands in
     if master.proc.poll() is None:
         master.proc.wait(timeout=15)
+
+
+def _start_view(session: str, port: int, log_dir: Path, link: list[str]) -> SiteChild:
+    """``telecath view`` beside the sites (its stderr in the log directory); stopped with them."""
+    view = SiteChild("view", [*SITE_COMMAND, "view", "--session", session, "--port", str(port), *link], log_dir)
+    print(f"Foxglove: open ws://127.0.0.1:{port} (layout deploy/foxglove/telecath.json)", file=sys.stderr, flush=True)
+    return view
 
 
 def _inject(fault: Fault, sites: SitePair) -> float:
