@@ -260,7 +260,7 @@ class SerialLink:
                     with self._cond:
                         self._latest = (message, t)
                         self._cond.notify_all()
-            elif isinstance(message, Pong):
+            elif isinstance(message, Pong) and not self.connected:
                 self._on_pong(message)
             elif frame.flags & FLAG_RESPONSE or isinstance(message, Error):
                 if isinstance(message, Error):
@@ -282,7 +282,7 @@ class SerialLink:
         self._last_board_seq = seq
 
     def _on_pong(self, pong: Pong) -> None:
-        if self.connected or pong.nonce != self._nonce:
+        if pong.nonce != self._nonce:
             return
         if pong.board != self.board:
             self.wrong_board = pong.board

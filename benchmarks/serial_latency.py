@@ -1,0 +1,118 @@
+#!/usr/bin/env python3
+"""Serial latency through the board emulator's pseudo-terminal (issue 14, item 6). Not a test: it measures.
+
+The host side is the shipped link (transport/serial/port.py: pyserial, reader thread, decoder);
+the board side is ``telecath board-emulator --board follower`` in its own process (McuSim
+behind the protocol, 1 kHz board tick). Every host tick (1 kHz) sends a FollowerSetpoint; the
+latency of setpoint seq S is from just before its write to the arrival (reader thread's clock)
+of the first FollowerState whose applied_seq is S: host write, pty, board read and apply, the
+wait for the board's next tick, its state write, pty, host decode. Printed beside the computed
+wire time of the two frames at 1 and 2 Mbaud (a pty has no baud rate: the wire time is what a
+real UART adds) and the bandwidth budget (docs/serial.md).
+
+    python benchmarks/serial_latency.py [--seconds 10] [--budget]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from transport.serial.budget import markdown_table, wire_time_s  # noqa: E402
+from transport.serial.messages import BoardKind, FollowerSetpoint, FollowerState  # noqa: E402
+from transport.serial.port import PortSpec, SerialLink  # noqa: E402
+
+
+def start_emulator(port: str) -> subprocess.Popen:
+    proc = subprocess.Popen([sys.executable, "-m", "telecath.cli", "board-emulator", "--board", "follower",
+                             "--port", port], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=REPO,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    line = proc.stdout.readline()
+    if json.loads(line).get("event") != "ready":
+        raise SystemExit(f"emulator did not start: {line!r}")
+    return proc
+
+
+def measure(link: SerialLink, seconds: float) -> tuple[np.ndarray, int]:
+    arrivals: list[tuple[int, float]] = []  # (applied_seq, arrival) of every state
+    ingest = link.ingest
+
+    def recording_ingest(data: bytes, t: float) -> None:  # every state's arrival, not only the newest
+        before = link.latest()
+        ingest(data, t)
+        latest = link.latest()
+        if latest is not None and latest is not before:
+            arrivals.append((latest[0].applied_seq, latest[1]))
+
+    link.ingest = recording_ingest
+    sent: list[tuple[int, float]] = []
+    zeros = (0.0,) * 5
+    t_next = time.monotonic()
+    end = t_next + seconds
+    while t_next < end:
+        time.sleep(max(0.0, t_next - time.monotonic() - 2e-4))  # then spin: the GIL is free meanwhile
+        while time.monotonic() < t_next:
+            pass
+        t = time.monotonic()
+        seq = link.send(FollowerSetpoint(zeros, zeros, zeros, grippers=0))
+        if seq is not None:
+            sent.append((seq, t))
+        t_next += 1e-3
+    time.sleep(0.05)
+    # a setpoint superseded before the board's next tick is answered by the first state that applied a later one
+    applied = np.maximum.accumulate(np.array([a for a, _ in arrivals]))
+    t_arr = np.array([t for _, t in arrivals])
+    seqs, t_sent = np.array([s for s, _ in sent]), np.array([t for _, t in sent])
+    idx = np.searchsorted(applied, seqs, side="left")
+    ok = idx < applied.size
+    return (t_arr[idx[ok]] - t_sent[ok]) * 1e3, int((~ok).sum())
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--budget", action="store_true", help="print the bandwidth budget table only")
+    args = ap.parse_args()
+    if args.budget:
+        print(markdown_table())
+        return 0
+    sys.setswitchinterval(0.0005)  # as the sites do: the reader thread gets the GIL promptly
+    port = str(Path(tempfile.mkdtemp(prefix="telecath-bench-")) / "follower.tty")
+    proc = start_emulator(port)
+    try:
+        link = SerialLink.open(PortSpec(port, text=f"serial:{port}"), BoardKind.FOLLOWER, "bench", FollowerState)
+        try:
+            lat, unanswered = measure(link, args.seconds)
+            status = link.status(time.monotonic())
+        finally:
+            link.close()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+    wire = {baud: (wire_time_s(FollowerSetpoint, baud) + wire_time_s(FollowerState, baud)) * 1e3
+            for baud in (1_000_000, 2_000_000)}
+    result = {
+        "setpoints": int(lat.size + unanswered), "answered": int(lat.size),
+        "setpoint_to_state_ms": {"median": round(float(np.median(lat)), 3), "p99": round(float(np.percentile(lat, 99)), 3),
+                                 "max": round(float(lat.max()), 3)},
+        "wire_time_ms (setpoint + state frames)": {f"{b // 1000} kBd": round(w, 3) for b, w in wire.items()},
+        "board_tick_ms": 1.0, "crc_errors": status.crc_errors, "lost_frames": status.lost_frames,
+    }
+    print(json.dumps(result, indent=2))
+    print(markdown_table())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
