@@ -10,7 +10,11 @@ wait for the board's next tick, its state write, pty, host decode. Printed besid
 wire time of the two frames at 1 and 2 Mbaud (a pty has no baud rate: the wire time is what a
 real UART adds) and the bandwidth budget (docs/serial.md).
 
-    python benchmarks/serial_latency.py [--seconds 10] [--budget]
+    python benchmarks/serial_latency.py [--seconds 10] [--budget] [--demo N]
+
+``--demo N``: N pairs of ``telecath demo --headless --json`` runs, in-process simulation and
+``--boards emulated`` alternated so the machine's load drifts over both alike; prints each run's
+tracking error RMS per DOF and the ratio emulated / in-process (the target: within 10 %).
 """
 
 from __future__ import annotations
@@ -79,14 +83,39 @@ def measure(link: SerialLink, seconds: float) -> tuple[np.ndarray, int]:
     return (t_arr[idx[ok]] - t_sent[ok]) * 1e3, int((~ok).sum())
 
 
+def _demo(boards: str, seconds: float) -> dict:
+    out = subprocess.run([sys.executable, "-m", "telecath.cli", "demo", "--headless", "--json", "--duration",
+                          f"{seconds:g}", "--boards", boards], capture_output=True, text=True, cwd=REPO, timeout=300)
+    summary = json.loads(out.stdout.strip().splitlines()[-1])
+    return {"tracking_error_rms": summary["tracking_error_rms"], "dropped": summary["dropped"],
+            "holds": len(summary["hold_events"])}
+
+
+def compare_demo(pairs: int, seconds: float) -> int:
+    runs: dict[str, list[dict]] = {"sim": [], "emulated": []}
+    for _ in range(pairs):
+        for boards in ("sim", "emulated"):
+            runs[boards].append(_demo(boards, seconds))
+            print(boards, json.dumps(runs[boards][-1]), flush=True)
+    mean = {b: {k: float(np.mean([r["tracking_error_rms"][k] for r in rs])) for k in ("T_mm", "R_deg", "B_deg")}
+            for b, rs in runs.items()}
+    print(json.dumps({"mean_tracking_error_rms": mean,
+                      "ratio_emulated_over_sim": {k: round(mean["emulated"][k] / mean["sim"][k], 3) for k in mean["sim"]}},
+                     indent=2))
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--budget", action="store_true", help="print the bandwidth budget table only")
+    ap.add_argument("--demo", type=int, metavar="N", help="compare N demo runs on emulated boards with N in-process")
     args = ap.parse_args()
     if args.budget:
         print(markdown_table())
         return 0
+    if args.demo:
+        return compare_demo(args.demo, args.seconds)
     sys.setswitchinterval(0.0005)  # as the sites do: the reader thread gets the GIL promptly
     port = str(Path(tempfile.mkdtemp(prefix="telecath-bench-")) / "follower.tty")
     proc = start_emulator(port)

@@ -76,6 +76,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stroke-mm", metavar="MM", help="follower feeder cart stroke (default 102.8 mm)")
     parser.add_argument("--port", type=int, help="follower listen port on 127.0.0.1 (default: a free one)")
     parser.add_argument("--keep-logs", metavar="DIR", help="keep the sites' logs and summaries in DIR")
+    parser.add_argument("--boards", choices=("sim", "emulated"), default="sim",
+                        help="sim: each site simulates its device in-process; emulated: both sites drive emulated "
+                             "boards over pseudo-terminals through the serial drivers (docs/serial.md) (default sim)")
     parser.add_argument("--view", action="store_true",
                         help="serve the run to Foxglove beside it (telecath view) on ws://127.0.0.1:--view-port")
     parser.add_argument("--view-port", default="8765", metavar="PORT", help="--view: its WebSocket port (default 8765)")
@@ -116,13 +119,16 @@ def run(args: argparse.Namespace) -> int:
     # start-up: the deployment (cryptography) loads only for --secure
     secure = _secure_loopback(log_dir, session, port) if args.secure else None
     endpoint = secure.endpoint if secure is not None else endpoint
-    with secure or contextlib.nullcontext(), SitePair(log_dir, shared, endpoint,
+    boards = _EmulatedBoards(log_dir, args) if args.boards == "emulated" else None
+    with boards or contextlib.nullcontext(), secure or contextlib.nullcontext(), SitePair(log_dir, shared, endpoint,
                                                       links=secure.site_links() if secure else None) as sites:
         try:
             sites.start_follower("--watchdog", args.watchdog, "--summary", str(log_dir / "follower.json"),
-                                 *(["--stroke-mm", args.stroke_mm] if args.stroke_mm else []), *loop_argv["follower"])
+                                 *(["--stroke-mm", args.stroke_mm] if args.stroke_mm else []), *loop_argv["follower"],
+                                 *(boards.site_flags("follower") if boards else []))
             sites.start_master("--duration", str(duration), "--operator", args.operator,
-                               "--summary", str(log_dir / "master.json"), *loop_argv["master"])
+                               "--summary", str(log_dir / "master.json"), *loop_argv["master"],
+                               *(boards.site_flags("master") if boards else []))
             if view_port is not None:
                 view = _start_view(session, view_port, log_dir, ["--config", str(secure.config("observer"))]
                                    if secure is not None else ["--connect", endpoint])
@@ -147,6 +153,32 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(json.dumps(summary))
     return 0
+
+
+class _EmulatedBoards:
+    """``--boards emulated``: ``telecath board-emulator`` for each site behind a pty in the log folder."""
+
+    def __init__(self, log_dir: Path, args: argparse.Namespace):
+        self.log_dir = log_dir
+        self.ports = {board: str(log_dir / f"{board}.tty") for board in ("follower", "master")}
+        self.extra = {"follower": ["--stroke-mm", args.stroke_mm] if args.stroke_mm else [],
+                      "master": ["--operator", args.operator]}
+        self.children: list[SiteChild] = []
+
+    def site_flags(self, site: str) -> list[str]:
+        return [f"--{site}-device", f"serial:{self.ports[site]}"]
+
+    def __enter__(self) -> "_EmulatedBoards":
+        for board, port in self.ports.items():
+            child = SiteChild(f"{board}-board", [*SITE_COMMAND, "board-emulator", "--board", board, "--port", port,
+                                                 *self.extra[board]], self.log_dir)
+            self.children.append(child)
+            child.wait_ready(30.0)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for child in self.children:
+            child.stop()
 
 
 def _watch(args: argparse.Namespace, sites: SitePair, observer, faults: list[Fault], t_fault: dict[str, float],
@@ -283,6 +315,8 @@ def _summarize(log_dir: Path, last_status: dict[str, AnyStatus], t_fault: dict, 
         "hold_latency_ms": _hold_latency_ms(f_summary, t_fault),
         "max_move_in_hold": f_summary.max_move_in_hold if f_summary is not None else None,
         "dropped": dropped,
+        "serial": {name: s.device_link for name, s in (("master", master), ("follower", follower))
+                   if s is not None and s.device_link is not None},
         "logs": str(log_dir),
     })
 
