@@ -194,7 +194,7 @@ def _update(entities: list[fg.SceneEntity]) -> bytes:
     return fg.SceneUpdate(entities=entities).encode()
 
 
-class _RateGate:
+class RateGate:
     """True at most ``max_hz`` times a second of log time (None: always)."""
 
     def __init__(self, max_hz: float | None):
@@ -230,10 +230,10 @@ class FoxgloveScene:
         self._origin_cm = np.asarray(frame.origin_cm, dtype=float)
         self._length_cm = 100.0 * self.kinematics.params.length_m
         self._upright = Rotation.from_matrix(frame.base_rotation(0.0))  # the base frame at R = 0
-        self._json_gate = _RateGate(json_max_hz)
-        self._tip_gate = _RateGate(TIP_MAX_HZ)
-        self._paths_gate = _RateGate(PATHS_MAX_HZ)
-        self._path_gate = _RateGate(PATH_RATE_HZ)
+        self._json_gate = RateGate(json_max_hz)
+        self._tip_gate = RateGate(TIP_MAX_HZ)
+        self._paths_gate = RateGate(PATHS_MAX_HZ)
+        self._path_gate = RateGate(PATH_RATE_HZ)
         n = int(PATH_SECONDS * PATH_RATE_HZ)
         self.measured_path_cm: deque = deque(maxlen=n)
         self.desired_path_cm: deque = deque(maxlen=n)

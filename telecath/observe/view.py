@@ -7,9 +7,9 @@ channels as recordings, docs/recording.md) and logs them to a ``foxglove.WebSock
 Foxglove (app or desktop) connects to ``ws://HOST:PORT`` and ``deploy/foxglove/telecath.json``
 lays the panels out.
 
-Threads: Zenoh callbacks only append ``(key, bytes, receive ns)`` to a bounded deque (the oldest
-go first when a stalled worker lets it fill: counted in ``dropped``); one worker thread decodes,
-derives and logs, and polls the status every ``status_interval_s``. The 1 kHz streams are
+Threads: Zenoh callbacks and a status thread (one query per site every ``status_interval_s``) only
+append ``(key, bytes, receive ns)`` to a bounded deque (the oldest go first when a stalled worker lets
+it fill: counted in ``dropped``); one worker thread decodes, derives and logs. The 1 kHz streams are
 thinned before they are decoded (``VIEW_RATES_HZ``): a view needs 100 points a second, not 1000.
 """
 
@@ -56,7 +56,7 @@ class LiveView:
         self._gates = {stream: RateGate(hz) for stream, hz in VIEW_RATES_HZ.items()}
         self._channels: dict[str, foxglove.Channel] = {}
         self._subscriber = None
-        self._worker: threading.Thread | None = None
+        self._threads: list[threading.Thread] = []
         self.received = 0
         self.dropped = 0  # samples the deque let go because the worker fell behind
         self.logged = 0  # Foxglove messages logged
@@ -81,8 +81,11 @@ class LiveView:
         except BaseException:
             self.close()
             raise
-        self._worker = threading.Thread(target=self._run, name="foxglove-view", daemon=True)
-        self._worker.start()
+        self._threads = [threading.Thread(target=self._run, name="foxglove-view", daemon=True)]
+        if self.status_interval_s > 0:
+            self._threads.append(threading.Thread(target=self._status_loop, name="view-status", daemon=True))
+        for thread in self._threads:
+            thread.start()
         return self
 
     def close(self) -> None:
@@ -94,9 +97,9 @@ class LiveView:
             self._subscriber = None
         self._stop.set()
         self._wake.set()
-        if self._worker is not None:
-            self._worker.join(5.0)
-            self._worker = None
+        for thread in self._threads:
+            thread.join(5.0)
+        self._threads.clear()
         for channel in self._channels.values():
             channel.close()
         self._channels.clear()
@@ -111,23 +114,36 @@ class LiveView:
     # -- Zenoh callback: only append
 
     def _on_sample(self, sample) -> None:
+        self._enqueue(str(sample.key_expr), sample.payload.to_bytes())
+
+    def _enqueue(self, key: str, payload: bytes) -> None:
         if len(self._pending) == MAX_PENDING:
             self.dropped += 1
-        self._pending.append((str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
-        self._wake.set()
+        self._pending.append((key, payload, time.time_ns()))
+        if len(self._pending) == 1:  # the worker drains all there is when it wakes (and every 50 ms anyway)
+            self._wake.set()
+
+    def _status_loop(self) -> None:
+        status_keys = [keys.status_key(self.session_name, site) for site in keys.SITES]
+        while not self._stop.is_set():
+            for key in status_keys:
+                try:
+                    for reply in self.zenoh.get(key, timeout=min(0.5, self.status_interval_s)):
+                        if reply.ok is not None:
+                            self._enqueue(key, reply.ok.payload.to_bytes())
+                except Exception:  # the session is closing under us
+                    if self._stop.is_set():
+                        return
+            self._stop.wait(self.status_interval_s)
 
     # -- worker thread
 
     def _run(self) -> None:
-        next_status = 0.0
         try:
             while not self._stop.is_set():
                 self._wake.wait(0.05)
                 self._wake.clear()
                 self._drain()
-                if self.status_interval_s > 0 and time.monotonic() >= next_status:
-                    next_status = time.monotonic() + self.status_interval_s
-                    self._poll_status()
         except BaseException as exc:  # kept for the caller (telecath view reports it)
             self.error = exc
 
@@ -137,9 +153,14 @@ class LiveView:
             key, payload, ns = pending.popleft()
             self.received += 1
             parts = key.split("/")
-            if len(parts) != 4 or parts[3] not in STREAM_TYPES:
+            if len(parts) != 4 or parts[1] != self.session_name:
                 continue
             site, stream = parts[2], parts[3]
+            if stream == "status":
+                self._status(payload, ns)
+                continue
+            if stream not in STREAM_TYPES:
+                continue
             gate = self._gates.get(stream)
             if gate is not None and not gate.open(key, ns):
                 continue
@@ -150,24 +171,13 @@ class LiveView:
                 continue
             self._log(self.scene.sample(site, stream, message, ns))
 
-    def _poll_status(self) -> None:
-        for site in keys.SITES:
-            try:
-                replies = list(self.zenoh.get(keys.status_key(self.session_name, site),
-                                              timeout=min(0.5, self.status_interval_s)))
-            except Exception:  # the session is closing under us
-                if self._stop.is_set():
-                    return
-                raise
-            for reply in replies:
-                if reply.ok is None:
-                    continue
-                try:
-                    status = decode_status(reply.ok.payload.to_bytes())
-                except (msgspec.DecodeError, msgspec.ValidationError):
-                    self.undecodable += 1
-                    continue
-                self._log(self.scene.status(status, time.time_ns()))
+    def _status(self, payload: bytes, ns: int) -> None:
+        try:
+            status = decode_status(payload)
+        except (msgspec.DecodeError, msgspec.ValidationError):
+            self.undecodable += 1
+            return
+        self._log(self.scene.status(status, ns))
 
     def _log(self, messages: list[FoxgloveMessage]) -> None:
         for message in messages:
