@@ -7,6 +7,7 @@ from telecath.core.joints import Forces, Joints
 from telecath.core.messages import (
     PROTOCOL_VERSION,
     STREAM_TYPES,
+    CatheterShape,
     Feedback,
     FollowerState,
     Heartbeat,
@@ -33,6 +34,8 @@ def test_every_stream_round_trips():
                         tip_angle_deg=12.5, measured=Joints(1, 2, 3), command_seq=4),
         "event": Transition(site="follower", seq=2, t=6.0, from_mode="ENGAGED", to_mode="HOLD", reason="watchdog",
                             engage_epoch=3, session_id="ab"),
+        "shape": CatheterShape(session_id="ab", seq=7, t_send=7.0, points_cm=[(16.5, -3.6, 38.8), (24.5, -3.6, 38.8)],
+                               measured=Joints(1, 2, 3), command_seq=6, wall_T_mm=10.0),
     }
     assert set(samples) == set(STREAM_TYPES)
     for stream, message in samples.items():
