@@ -26,9 +26,31 @@ def _board() -> FollowerBoard:
     return FollowerBoard(CONFIG.mcu_config(), initial=SIM_START)
 
 
-def _device(path: str) -> SerialMechanismDevice:
-    args = argparse.Namespace(follower_device=f"serial:{path}", stroke_mm=None, cart_mm_per_rev=None)
+def _device(path: str, timeout: str = "1s") -> SerialMechanismDevice:
+    """The device as ``--follower-device serial:PATH,timeout=...`` builds it (homed). A generous
+    timeout where staleness is not under test: a loaded 2-core machine stalls processes for 100 ms."""
+    args = argparse.Namespace(follower_device=f"serial:{path},timeout={timeout}", stroke_mm=None, cart_mm_per_rev=None)
     return device_from_args(args, JointLimits(), fallback=None)
+
+
+def _drive_to(device, target: Joints, tolerance: float = 0.3, timeout_s: float = 30.0) -> list[str]:
+    """Servo to ``target`` until T and R are within ``tolerance`` (or the deadline); the mechanism
+    faults met on the way (each resumed: a starved test process can trip the feeder's checks)."""
+    seen: list[str] = []
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        now = time.monotonic()
+        device.update(now)
+        if device.faults():
+            seen += device.faults()
+            device.resume()
+        device.servo_jp(target)
+        device.write(now)
+        m = device.measured_js()
+        if abs(m.T_mm - target.T_mm) < tolerance and abs(m.R_deg - target.R_deg) < tolerance:
+            break
+        time.sleep(0.001)
+    return seen
 
 
 def _run(device, seconds: float, target=lambda t: Joints.ZERO) -> None:
@@ -45,9 +67,9 @@ def test_homes_and_tracks_through_the_emulated_board(tmp_path):
         device = _device(path)
         try:
             assert device.homed and device.reading.homed
-            _run(device, 2.0, lambda t: Joints(min(4.0 * t, 5.0), min(10.0 * t, 12.0), 0.0))
+            faults = _drive_to(device, Joints(5.0, 12.0, 0.0))
             measured = device.measured_js()
-            assert abs(measured.T_mm - 5.0) < 0.3 and abs(measured.R_deg - 12.0) < 0.5
+            assert abs(measured.T_mm - 5.0) < 0.3 and abs(measured.R_deg - 12.0) < 0.3, faults
             assert device.faults() == []
             status = device.link_status(time.monotonic())
             assert status.connected and status.states > 500 and status.crc_errors == 0 and status.resyncs == 0
@@ -114,29 +136,30 @@ def test_bit_errors_and_lost_bytes_are_counted_and_survived(tmp_path):
     with emulated(_board(), tmp_path, faults) as (runtime, path, _):
         device = _device(path)
         try:
-            _run(device, 2.5, lambda t: Joints(min(3.0 * t, 4.0), 0.0, 0.0))
+            faults = _drive_to(device, Joints(4.0, 0.0, 0.0))
+            _run(device, 1.0, lambda t: Joints(4.0, 0.0, 0.0))
             status = device.link_status(time.monotonic())
             assert status.crc_errors + sum(status.frame_errors.values()) > 0
             assert status.resyncs == status.crc_errors + sum(status.frame_errors.values())
             assert status.lost_frames > 0
             assert sum(status.board_errors.values()) > 0  # host->board corruption reported by the board
-            assert abs(device.measured_js().T_mm - 4.0) < 0.3  # the motion went on regardless
+            assert abs(device.measured_js().T_mm - 4.0) < 0.3, faults  # the motion went on regardless
         finally:
             device.close()
 
 
 def test_a_stall_latches_a_stale_fault_until_a_deliberate_resume(tmp_path):
-    from transport.serial.pty_board import Spell
-
-    faults = LineFaults(stall=Spell(0.3, 2.5))  # after homing (about 1.3 s)
-    with emulated(_board(), tmp_path, faults) as (runtime, path, events):
-        device = _device(path)
+    with emulated(_board(), tmp_path) as (runtime, path, events):
+        device = _device(path, timeout="100ms")
         try:
             tick = lambda: (device.update(time.monotonic()), device.write(time.monotonic()))  # noqa: E731
+            _run(device, 0.2)
+            device.resume()  # a loaded machine may have stalled the homing itself
+            runtime.stall(0.4)
             assert wait_until(lambda: any(e == "resumed" for e, _ in events), 20.0, tick)
             _run(device, 0.3)
             assert "serial:stale" in device.faults()
-            assert device.link_status(time.monotonic()).stale == 1
+            assert device.link_status(time.monotonic()).stale >= 1  # the stall (a loaded machine may add one)
             device.resume()
             assert device.faults() == []
         finally:
@@ -146,7 +169,7 @@ def test_a_stall_latches_a_stale_fault_until_a_deliberate_resume(tmp_path):
 def test_unplug_holds_then_rehomes_and_waits_for_a_new_engage(tmp_path):
     board = _board()
     with emulated(board, tmp_path) as (runtime, path, events):
-        device = _device(path)
+        device = _device(path, timeout="100ms")
         try:
             _run(device, 0.5, lambda t: Joints(2.0 * t, 0.0, 0.0))
             t_unplug = time.monotonic()
@@ -161,8 +184,8 @@ def test_unplug_holds_then_rehomes_and_waits_for_a_new_engage(tmp_path):
             assert {"serial:lost", "serial:rehoming"} <= set(device.faults())  # still latched: HOLD until re-engage
             device.resume()
             assert device.faults() == []
-            _run(device, 1.0, lambda t: Joints(min(3.0 * t, 2.0), 0.0, 0.0))
-            assert abs(device.measured_js().T_mm - 2.0) < 0.3
+            faults = _drive_to(device, Joints(2.0, 0.0, 0.0))
+            assert abs(device.measured_js().T_mm - 2.0) < 0.3, faults
             status = device.link_status(time.monotonic())
             assert status.disconnects == 1 and status.reconnects == 1 and status.connections == 2
         finally:

@@ -189,6 +189,7 @@ class BoardRuntime:
         self.errors_sent = 0
         self._stall_done = self._unplug_done = False
         self._unplug_request: float | None = None
+        self._stall_request: float | None = None
 
     def board_time(self) -> float:
         return self.clock() - self._t0
@@ -196,6 +197,10 @@ class BoardRuntime:
     def unplug(self, length_s: float) -> None:
         """Unplug now for ``length_s`` (from another thread: the loop does it at its next turn)."""
         self._unplug_request = length_s
+
+    def stall(self, length_s: float) -> None:
+        """Freeze the board now for ``length_s`` (from another thread, like :meth:`unplug`)."""
+        self._stall_request = length_s
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
         path = self.line.open()
@@ -254,6 +259,9 @@ class BoardRuntime:
     # ------------------------------------------------------------------ stall and unplug
     def _scheduled_faults(self, stop: threading.Event) -> None:
         f = self.faults
+        if self._stall_request is not None:
+            length, self._stall_request = self._stall_request, None
+            self._freeze(length, stop)
         if self._unplug_request is not None:
             length, self._unplug_request = self._unplug_request, None
             self._do_unplug(length, stop)
@@ -262,12 +270,15 @@ class BoardRuntime:
         since = self.clock() - self._host_first
         if f.stall is not None and not self._stall_done and since >= f.stall.at_s:
             self._stall_done = True
-            self.on_event("stalled", length_s=f.stall.length_s)
-            stop.wait(f.stall.length_s)  # the board is frozen: neither reads nor sends
-            self.on_event("resumed")
+            self._freeze(f.stall.length_s, stop)
         if f.unplug is not None and not self._unplug_done and since >= f.unplug.at_s:
             self._unplug_done = True
             self._do_unplug(f.unplug.length_s, stop)
+
+    def _freeze(self, length_s: float, stop: threading.Event) -> None:
+        self.on_event("stalled", length_s=length_s)
+        stop.wait(length_s)  # the board is frozen: neither reads nor sends
+        self.on_event("resumed")
 
     def _do_unplug(self, length_s: float, stop: threading.Event) -> None:
         self.line.close()
