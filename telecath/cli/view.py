@@ -54,7 +54,8 @@ def run(args: argparse.Namespace) -> int:
         try:
             view.start()
         except RuntimeError as exc:  # the SDK's bind error (port in use, bad address)
-            raise UserError(f"--port/--host: cannot serve on {args.host}:{port}: {exc}") from None
+            reason = "in use" if "in use" in str(exc) else str(exc)
+            raise UserError(f"--port/--host: cannot serve on {args.host}:{port}: {reason}") from None
         try:
             with stop_on_signals() as stop:
                 print(f"serving telecath/{session}/** to Foxglove on ws://{args.host}:{view.port} "
