@@ -14,7 +14,7 @@ import gc
 import os
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 from telecath.core.errors import UserError
@@ -142,30 +142,57 @@ class LoopTimer:
 
     def summary(self) -> dict:
         elapsed = (self._last_start - self.started_at) if self.ticks > 1 else 0.0
-        bins = list(self._jitter_bins)
-        total = sum(bins)
+        histogram = _coarse_histogram(self._jitter_bins)
         return {
             "rate_hz_target": round(1.0 / self.period, 3),
             "loop_hz": round((self.ticks - 1) / elapsed, 2) if elapsed > 0 else 0.0,
             "ticks": self.ticks,
             "overruns": self.overruns,
-            "period_jitter_p50_us": _bin_quantile_us(bins, total, 0.50),
-            "period_jitter_p99_us": _bin_quantile_us(bins, total, 0.99),
-            "period_jitter_max_us": round(self._jitter_max * 1e6, 1) if total else None,
+            "period_jitter_p50_us": histogram_quantile_us(histogram, (), 0.50),
+            "period_jitter_p99_us": histogram_quantile_us(histogram, (), 0.99),
+            "period_jitter_max_us": round(self._jitter_max * 1e6, 1) if histogram else None,
+            "period_jitter_histogram": histogram,
         }
 
 
-def _bin_quantile_us(bins: list[int], total: int, q: float) -> float | None:
-    """Upper edge (µs) of the histogram bin holding quantile q."""
-    if total == 0:
+def _coarse_edges() -> list[int]:
+    """Group ends (in 5 µs bins) of the published histogram: 5 µs steps to 100 µs, then 10 % wider
+    each (about 75 groups up to 20 ms, so a status stays small; a quantile is within 10 %)."""
+    edges = list(range(1, 21))
+    while edges[-1] < _BINS:
+        edges.append(min(_BINS, max(edges[-1] + 1, round(edges[-1] * 1.1))))
+    return edges
+
+
+_COARSE_EDGES = _coarse_edges()
+
+
+def _coarse_histogram(bins: list[int]) -> list[tuple[float, int]]:
+    """(group upper edge µs, ticks) of the non-empty groups of ``bins``."""
+    out, start = [], 0
+    for end in _COARSE_EDGES:
+        n = sum(bins[start:end])
+        if n:
+            out.append((round(end * _BIN_S * 1e6, 1), n))
+        start = end
+    return out
+
+
+def histogram_quantile_us(later: Sequence[tuple[float, int]], earlier: Sequence[tuple[float, int]],
+                          q: float) -> float | None:
+    """Quantile q (µs) of the periods between two ``period_jitter_histogram`` snapshots of one loop
+    (the upper edge of its bin); None when no tick fell between them."""
+    before = dict(earlier)
+    between = [(edge, n - before.get(edge, 0)) for edge, n in later]
+    total = sum(n for _, n in between)
+    if total <= 0:
         return None
-    target = q * total
     running = 0
-    for i, count in enumerate(bins):
-        running += count
-        if running >= target:
-            return round((i + 1) * _BIN_S * 1e6, 1)
-    return round(_BINS * _BIN_S * 1e6, 1)
+    for edge, n in between:
+        running += n
+        if running >= q * total:
+            return edge
+    return between[-1][0]
 
 
 class Periodic:

@@ -50,6 +50,9 @@ class LoopStatus(msgspec.Struct, frozen=True):
     period_jitter_p50_us: float | None = None
     period_jitter_p99_us: float | None = None
     period_jitter_max_us: float | None = None
+    # (bin upper edge µs, ticks) of the non-empty 5 µs bins since start: the quantiles of any
+    # window come from two snapshots (telecath.core.loop.histogram_quantile_us)
+    period_jitter_histogram: list[tuple[float, int]] = []
 
 
 class StreamStatus(msgspec.Struct):

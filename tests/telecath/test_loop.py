@@ -1,6 +1,6 @@
 import pytest
 
-from telecath.core.loop import LoopTimer
+from telecath.core.loop import LoopTimer, histogram_quantile_us
 
 
 class FakeClock:
@@ -48,6 +48,26 @@ def test_jitter_quantiles():
     summary = timer.summary()
     assert summary["period_jitter_p50_us"] <= 5.0
     assert summary["period_jitter_max_us"] == pytest.approx(500.0, abs=1)
+
+
+def test_a_windows_quantiles_come_from_two_histogram_snapshots():
+    clock = FakeClock()
+    timer = LoopTimer(1000, clock=clock, sleep=clock.sleep, spin_s=0.0)
+    clock.extra = [0.0] * 200  # a quiet first window
+    for _ in range(201):
+        timer.wait()
+    first = timer.summary()["period_jitter_histogram"]
+    clock.extra = [0.0003, 0.0, 0.0, 0.0] * 50  # then every fourth wake-up 300 µs late: half the periods off
+    for _ in range(200):
+        timer.wait()
+    later = timer.summary()["period_jitter_histogram"]
+    assert histogram_quantile_us(first, (), 0.99) == 5.0
+    assert 300.0 <= histogram_quantile_us(later, first, 0.99) <= 330.0  # the second window alone (10 % groups)
+    assert histogram_quantile_us(later, first, 0.45) == 5.0
+    assert histogram_quantile_us(later, first, 0.55) >= 300.0
+    assert histogram_quantile_us(later, (), 0.70) == 5.0  # since the start: a quarter of the periods off
+    assert histogram_quantile_us(later, (), 0.80) >= 300.0
+    assert histogram_quantile_us(later, later, 0.99) is None
 
 
 def test_rate_must_be_positive():
