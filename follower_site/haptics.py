@@ -10,6 +10,7 @@ coupling packet to send back in the ``Feedback``. It records a trace for experim
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 
 from follower_site.sim_device import LagFollowerDevice
 from sim.tissue import ContactEnvironment
@@ -55,6 +56,17 @@ class ContactFollowerDevice(LagFollowerDevice):
         return self._force
 
 
+def params_for_device(device, params=DEFAULT_PARAMS):
+    """The coupling's follower parameters for the device in use: TDPA plans each step against the
+    largest force jump the device's own sensing can show (``device.force_jump_bounds()``, port
+    units; friction reversals, sensor noise), never below the defaults."""
+    bounds = getattr(device, "force_jump_bounds", None)
+    if bounds is None:
+        return params
+    return tuple(replace(dof, tdpa=replace(dof.tdpa, force_jump_bound=max(dof.tdpa.force_jump_bound, 1.5 * j)))
+                 for dof, j in zip(params, bounds()))
+
+
 class FollowerHaptics:
     """Follower port of the coupling for three DOFs, in interface units at its boundary."""
 
@@ -79,6 +91,12 @@ class FollowerHaptics:
         self._engaged = False
         self._x_ref: list[float] | None = None
         self._last_now: float | None = None
+
+    @classmethod
+    def for_device(cls, kind, device, rate_hz: float = 1000.0, params=DEFAULT_PARAMS, record: bool = False):
+        """The follower port configured from ``device``: its servo's step fraction and its sensing."""
+        return cls(kind, rate_hz=rate_hz, params=params_for_device(device, params), record=record,
+                   servo_response=device.step_fraction)
 
     def step(self, now: float, mode: Mode, session: str | None, epoch: int, setpoint: Joints | None,
              incoming: CouplingPacket | None, measured: Joints, force: Forces,

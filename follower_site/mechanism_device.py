@@ -81,13 +81,24 @@ class MechanismConfig:
 
 
 FAULT_LOG_KEPT = 100  # the newest mechanism faults kept for the summary (all are counted)
+VELOCITY_FILTER_HZ = 40.0  # the shaft velocity the loads see, from the handler's encoders
 
 
 class MechanismFollowerDevice:
     """Handler + feeder behind the sequencer. Call :meth:`home` before the loop starts."""
 
-    def __init__(self, config: MechanismConfig = MechanismConfig(), mcu: FollowerMcu | None = None):
+    def __init__(self, config: MechanismConfig = MechanismConfig(), mcu: FollowerMcu | None = None,
+                 loads=None, sensors=None):
+        """loads: what the catheter meets (``loads(now, q, qd) -> Forces``, true values: e.g.
+        :class:`follower_site.rod_worker.LiveCatheter`); sensors: what reads them
+        (:class:`follower_site.load_cell.ForceSensors`). Without loads the mechanism senses nothing."""
         self.config = config
+        self.loads = loads
+        self.sensors = sensors
+        self.environment = getattr(loads, "environment", None)  # the vessel, for views (shape.wall_of)
+        self._true_force = self._sensed_force = Forces.ZERO
+        self._prev_q: tuple[float, Joints] | None = None
+        self._qd = Joints.ZERO
         self.seq_config = config.sequencer_config()
         self.mcu: FollowerMcu = mcu if mcu is not None else McuSim(config.mcu_config())
         self._offset: float | None = None  # device time = mcu time: the board's clock runs on from homing
@@ -134,7 +145,22 @@ class MechanismFollowerDevice:
         self._target = self.measured_js()
 
     def measured_jf(self) -> Forces:
-        return Forces.ZERO
+        """The sensors' reading: the load cell at the feeder's gripping point (T) and the handler's
+        torque estimates (R, B); zero without loads."""
+        return self._sensed_force
+
+    def force_jump_bounds(self) -> tuple[float, float, float]:
+        """The largest sensed force step not due to this tick's motion, per DOF in port units (N, N·m):
+        friction reversals of the loads plus the sensors' quantum and noise (6 sigma). The coupling's
+        follower port plans with it (``follower_site.haptics.params_for_device``)."""
+        loads = getattr(self.loads, "friction_jump", None)
+        friction = loads() if loads is not None else (0.0, 0.0, 0.0)
+        sensor = self.sensors.jump() if self.sensors is not None else (0.0, 0.0, 0.0)
+        return tuple(f + s for f, s in zip(friction, sensor))
+
+    def true_jf(self) -> Forces:
+        """The model's true loads on the catheter (for reports: sensed vs true)."""
+        return self._true_force
 
     def step_fraction(self, dt: float) -> float:
         """The fraction of its setpoint error the handler closes in one tick of dt seconds.
@@ -150,6 +176,21 @@ class MechanismFollowerDevice:
             self._offset = self._reading.t - now
         self.mcu.step_to(now + self._offset)
         self._reading = self.mcu.read()
+        if self.loads is not None:
+            self._sense(now)
+
+    def _sense(self, now: float) -> None:
+        q = self.measured_js()
+        prev, self._prev_q = self._prev_q, (now, q)
+        if prev is None or now <= prev[0]:
+            qd = Joints.ZERO
+        else:
+            raw = ((a - b) / (now - prev[0]) for a, b in zip(q.as_tuple(), prev[1].as_tuple()))
+            k = 1.0 - math.exp(-2.0 * math.pi * VELOCITY_FILTER_HZ * (now - prev[0]))  # encoder counts -> smooth
+            qd = Joints.of(old + (new - old) * k for old, new in zip(self._qd.as_tuple(), raw))
+        self._qd = qd
+        self._true_force = self.loads.loads(now, q, qd)
+        self._sensed_force = self.sensors.sense(now, self._true_force) if self.sensors is not None else self._true_force
 
     def write(self, now: float) -> None:
         """Run the feeder's sequencer on this tick's reading and setpoint (or HOLD) and send the
@@ -174,7 +215,8 @@ class MechanismFollowerDevice:
         self._max_twist = max(self._max_twist, abs(state.twist_deg))
 
     def close(self) -> None:
-        pass
+        if self.loads is not None and hasattr(self.loads, "close"):
+            self.loads.close()
 
     def _log_fault(self, t: float, name: str) -> None:
         phase = self._state.phase.value if self._state is not None else "NOT_HOMED"

@@ -63,8 +63,7 @@ def follower_haptics(args: argparse.Namespace, device, rate_hz: float):
     """The coupling's follower port planned for this device's servo (None: direct with no trace)."""
     if args.coupling == "direct" and not args.trace:
         return None
-    return FollowerHaptics(args.coupling, rate_hz=rate_hz, record=bool(args.trace),
-                           servo_response=device.step_fraction)
+    return FollowerHaptics.for_device(args.coupling, device, rate_hz, record=bool(args.trace))
 
 
 def write_trace(args: argparse.Namespace, node) -> None:

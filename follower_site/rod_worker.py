@@ -1,0 +1,420 @@
+"""The live catheter model in the follower: the BDF-alpha rod stepped in real time against the vessel.
+
+* :class:`RodStepper` - one rod (``sim.catheter.dynamics``, Euler in s, 20 nodes, dt 5 ms:
+  200 Hz) with the vessel wall solved at its tip (:func:`sim.vessel.step_rod_in_vessel`); input
+  the shaft's T, R (after the shaft transmission) and the tip angle (after the knob model),
+  output a flat sample (:data:`SAMPLE_FIELDS` + the centerline nodes).
+* :class:`RodWorkerProcess` - the stepper in a spawned process (numpy holds the GIL on these
+  small arrays, so a thread would take time from the 1 kHz loop), paced to real time. Input and
+  output live in shared memory behind a sequence counter: the loop writes the newest joints and
+  reads the newest sample, never waiting (a torn read keeps the previous sample).
+* :class:`InlineRod` - the same stepper on the caller's clock (lockstep: deterministic).
+* :class:`LiveCatheter` - what the follower uses: the tip map (``CatheterSim``) for the knob and
+  transmission states and as the **fallback**, the rod when its sample is fresh; the true loads
+  on the catheter for the mechanism's sensors; the tip stream's message and the shape source.
+  A stale sample (older than ``max_age_s``) or a worker error switches to the tip map, counted in
+  ``status()["fallbacks"]``.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import time
+
+import numpy as np
+
+from follower_site.shape import SOURCE_ROD_MODEL, SOURCE_TIP_MAP, rod_nodes_to_world_cm
+from telecath.core.joints import Forces, Joints
+from telecath.core.messages import TipState
+
+ROD_DT_S = 0.005
+ROD_NODES = 20
+INPUT_FIELDS = ("seq", "t", "T_mm", "R_deg", "tip_angle_deg", "T_velocity_mm_s")
+SAMPLE_FIELDS = ("seq", "input_t", "sim_time_s", "realtime_factor", "iterations", "step_ms", "error",
+                 "tip_x_cm", "tip_y_cm", "tip_z_cm", "dir_x", "dir_y", "dir_z", "wall_fx_n", "wall_fy_n",
+                 "wall_fz_n", "base_force_axial_n", "base_torque_axial_mnm", "tip_angle_deg", "T_mm", "R_deg")
+_S = {name: i for i, name in enumerate(SAMPLE_FIELDS)}
+_I = {name: i for i, name in enumerate(INPUT_FIELDS)}
+
+
+class RodStepper:
+    """The rod against the wall, one dt per :meth:`step`; pure but for its own state."""
+
+    def __init__(self, wall, dt: float = ROD_DT_S, nodes: int = ROD_NODES):
+        # start-up: the rod model (scipy) loads only when a live rod is asked for
+        from sim.catheter.dynamics import CatheterDynamics
+        from sim.catheter.kinematics import CatheterKinematics
+
+        self.kinematics = CatheterKinematics()
+        self.wall = wall
+        self.model = CatheterDynamics(self.kinematics.params, dt=dt, nodes=nodes)
+        self.nodes = nodes
+        self._state = self.model.initial_state(self._loads(0.0, 0.0))
+        self.rest_tip_z_m = float(self._state.tip_position[2])  # the tip touches the wall at T = wall position
+        self.sample_size = len(SAMPLE_FIELDS) + 3 * nodes
+
+    def _loads(self, rotation_deg: float, tip_angle_deg: float):
+        from sim.catheter.params import RodLoads
+
+        params, frame = self.kinematics.params, self.kinematics.frame
+        return RodLoads(tendon_tension_n=params.tension_for_tip_angle(math.radians(tip_angle_deg)),
+                        gravity_m_s2=frame.gravity_in_rod_frame(rotation_deg))
+
+    def step(self, out: np.ndarray, T_mm: float, R_deg: float, tip_angle_deg: float, T_velocity_mm_s: float) -> None:
+        """Advance dt with the base at (T, R), write the sample into ``out`` (sample_size,) from index 7
+        (the caller fills seq, times, realtime factor, step time and the error flag)."""
+        from sim.catheter.kinematics import pose_from_rod
+        from sim.vessel import step_rod_in_vessel
+
+        wall_z = self.rest_tip_z_m + (self.wall.position_mm - T_mm) * 1e-3
+        self._state, f_rod = step_rod_in_vessel(self.model, self._state, self._loads(R_deg, tip_angle_deg), self.wall,
+                                                wall_z, -T_velocity_mm_s * 1e-3)
+        s, frame = self._state, self.kinematics.frame
+        pose = pose_from_rod(frame, T_mm, R_deg, s.tip_position, s.tip_rotation)
+        out[_S["iterations"]] = s.iterations
+        out[_S["sim_time_s"]] = s.time_s
+        out[_S["tip_x_cm"]:_S["tip_z_cm"] + 1] = pose.position_cm
+        out[_S["dir_x"]:_S["dir_z"] + 1] = pose.direction
+        out[_S["wall_fx_n"]:_S["wall_fz_n"] + 1] = frame.base_rotation(R_deg) @ f_rod
+        out[_S["base_force_axial_n"]] = s.nodes[0, 2, 4]
+        out[_S["base_torque_axial_mnm"]] = 1e3 * s.nodes[0, 2, 5]
+        out[_S["tip_angle_deg"]], out[_S["T_mm"]], out[_S["R_deg"]] = tip_angle_deg, T_mm, R_deg
+        out[len(SAMPLE_FIELDS):] = s.positions.reshape(-1)
+
+
+class _Sample:
+    """A copy of one output sample with named access."""
+
+    __slots__ = ("data", "nodes")
+
+    def __init__(self, data: np.ndarray, nodes: int):
+        self.data = data
+        self.nodes = nodes
+
+    def __getitem__(self, name: str) -> float:
+        return float(self.data[_S[name]])
+
+    def vector(self, first: str) -> np.ndarray:
+        i = _S[first]
+        return self.data[i:i + 3]
+
+    def nodes_m(self) -> np.ndarray:
+        return self.data[len(SAMPLE_FIELDS):].reshape(self.nodes, 3)
+
+
+class InlineRod:
+    """The stepper on the caller's clock: :meth:`advance` steps every dt of ``now`` (lockstep)."""
+
+    def __init__(self, wall, dt: float = ROD_DT_S, nodes: int = ROD_NODES):
+        self.stepper = RodStepper(wall, dt, nodes)
+        self.dt = dt
+        self.nodes = nodes
+        self._input: tuple | None = None
+        self._next: float | None = None
+        self._out = np.zeros(self.stepper.sample_size)
+        self._latest: _Sample | None = None
+        self.error: str | None = None
+        self.steps = 0
+
+    def put(self, now: float, T_mm: float, R_deg: float, tip_angle_deg: float, T_velocity_mm_s: float) -> None:
+        self._input = (now, T_mm, R_deg, tip_angle_deg, T_velocity_mm_s)
+        self.advance(now)
+
+    def advance(self, now: float) -> None:
+        if self._input is None or self.error is not None:
+            return
+        if self._next is None:
+            self._next = now
+        while self._next <= now:
+            t, T, R, angle, v = self._input
+            try:
+                self.stepper.step(self._out, T, R, angle, v)
+            except RuntimeError as exc:  # the shooting did not converge (a snap-through): tip map from now on
+                self.error = str(exc)
+                return
+            self.steps += 1
+            self._out[_S["seq"]] = self.steps
+            self._out[_S["input_t"]] = t
+            self._out[_S["realtime_factor"]] = math.nan  # simulated clock
+            self._latest = _Sample(self._out.copy(), self.nodes)
+            self._next += self.dt
+
+    def latest(self) -> _Sample | None:
+        return self._latest
+
+    def close(self) -> None:
+        pass
+
+
+def _worker_main(wall, dt: float, nodes: int, inputs, outputs, stop, ready) -> None:
+    """The worker process: step in real time on the newest input, publish each sample."""
+    import os
+
+    try:
+        os.nice(5)  # the control loop keeps priority on a busy machine
+    except OSError:
+        pass
+    stepper = RodStepper(wall, dt, nodes)
+    out = np.zeros(stepper.sample_size)
+    shared = np.frombuffer(outputs, dtype=np.float64)
+    inp = np.frombuffer(inputs, dtype=np.float64)
+    ready.set()
+    start = None
+    steps = 0
+    while not stop.is_set():
+        for _ in range(3):  # a consistent input snapshot (the loop may be writing)
+            s1 = inp[0]
+            snapshot = inp.copy()
+            if s1 == inp[0] and int(s1) % 2 == 0:
+                break
+        if snapshot[0] == 0:  # no input yet
+            stop.wait(dt)
+            continue
+        if start is None:
+            start = time.perf_counter()
+        t0 = time.perf_counter()
+        try:
+            stepper.step(out, snapshot[_I["T_mm"]], snapshot[_I["R_deg"]], snapshot[_I["tip_angle_deg"]],
+                         snapshot[_I["T_velocity_mm_s"]])
+        except RuntimeError:
+            out[_S["error"]] = 1.0
+        steps += 1
+        now = time.perf_counter()
+        out[_S["input_t"]] = snapshot[_I["t"]]
+        out[_S["step_ms"]] = (now - t0) * 1e3
+        out[_S["realtime_factor"]] = steps * dt / max(now - start, 1e-9)
+        seq = shared[0] + 1.0  # odd while writing
+        shared[0] = seq
+        shared[1:] = out[1:]
+        shared[0] = seq + 1.0
+        if out[_S["error"]]:
+            return
+        ahead = start + steps * dt - time.perf_counter()
+        if ahead > 0:
+            stop.wait(ahead)
+
+
+class RodWorkerProcess:
+    """The stepper in a spawned process; :meth:`put` and :meth:`latest` never wait for it."""
+
+    def __init__(self, wall, dt: float = ROD_DT_S, nodes: int = ROD_NODES, start_timeout_s: float = 60.0):
+        ctx = mp.get_context("spawn")  # fork after zenoh is loaded can hang (DESIGN.md)
+        self.dt, self.nodes = dt, nodes
+        self._inputs = ctx.RawArray("d", len(INPUT_FIELDS))
+        self._outputs = ctx.RawArray("d", len(SAMPLE_FIELDS) + 3 * nodes)
+        self._in = np.frombuffer(self._inputs, dtype=np.float64)
+        self._out = np.frombuffer(self._outputs, dtype=np.float64)
+        self._stop = ctx.Event()
+        ready = ctx.Event()
+        self._process = ctx.Process(target=_worker_main, name="telecath-rod-worker", daemon=True,
+                                    args=(wall, dt, nodes, self._inputs, self._outputs, self._stop, ready))
+        self._process.start()
+        if not ready.wait(start_timeout_s):
+            self.close()
+            raise RuntimeError(f"rod worker did not start within {start_timeout_s:g} s")
+        self._latest: _Sample | None = None
+        self._seq = 0.0
+        self.steps = 0
+
+    @property
+    def error(self) -> str | None:
+        if self._latest is not None and self._latest["error"]:
+            return "shooting did not converge"
+        if not self._process.is_alive():
+            return f"worker exited ({self._process.exitcode})"
+        return None
+
+    def put(self, now: float, T_mm: float, R_deg: float, tip_angle_deg: float, T_velocity_mm_s: float) -> None:
+        self._seq += 2.0
+        self._in[0] = self._seq - 1.0  # odd: writing
+        self._in[1:] = (now, T_mm, R_deg, tip_angle_deg, T_velocity_mm_s)
+        self._in[0] = self._seq
+
+    def latest(self) -> _Sample | None:
+        s1 = self._out[0]
+        if s1 > 0 and int(s1) % 2 == 0 and (self._latest is None or s1 != self._latest.data[0]):
+            copy = self._out.copy()
+            if copy[0] == s1 == self._out[0]:
+                self._latest = _Sample(copy, self.nodes)
+                self.steps = int(s1) // 2
+        return self._latest
+
+    def close(self) -> None:
+        self._stop.set()
+        self._process.join(2.0)
+        if self._process.is_alive():
+            self._process.terminate()
+            self._process.join(2.0)
+
+
+class LiveCatheter:
+    """The follower's catheter: the tip map for knob and transmission (and as the fallback), the
+    live rod when it keeps up, the loads on the catheter for the sensors, the tip stream and shape.
+
+    ``rod``: an :class:`InlineRod` or :class:`RodWorkerProcess` (None: the tip map only);
+    ``environment``: :class:`sim.vessel.VesselEnvironment`; ``tip_map_sim``: a
+    ``follower_site.catheter_sim.CatheterSim``."""
+
+    def __init__(self, tip_map_sim, environment, rod=None, max_age_s: float = 4 * ROD_DT_S):
+        self.map = tip_map_sim
+        self.environment = environment
+        self.rod = rod
+        self.max_age_s = max_age_s
+        self.rate_hz = tip_map_sim.rate_hz
+        self.period_s = tip_map_sim.period_s
+        kin = tip_map_sim.tip_map.kinematics
+        self._frame = kin.frame
+        self._axis = np.asarray(kin.frame.insertion_axis, dtype=float)
+        self._axis /= np.linalg.norm(self._axis)
+        self._rest_axial_cm: float | None = None
+        self._next: float | None = None
+        self._sample: _Sample | None = None
+        self._previous: _Sample | None = None
+        self._map_next: float | None = None
+        self._shaft_offset_mm = 0.0
+        self._shaft = Forces.ZERO  # lumen + knob at the tip rate, plus the introducer (below)
+        self._shaft_introducer = (0.0, 0.0)
+        self.source = SOURCE_TIP_MAP
+        self.fallbacks = 0  # rod -> tip map switches
+        self.fallback_ticks = 0
+        self.rod_ticks = 0
+        self.true_force = Forces.ZERO
+        self.tip_force_n = (0.0, 0.0, 0.0)
+        self.joints = Joints.ZERO
+        self.steps = 0
+        self.node_count = rod.nodes if rod is not None else 0
+
+    # ---------------------------------------------------------------- the loop's side (every tick)
+    def loads(self, now: float, q: Joints, qd: Joints) -> Forces:
+        """Feed the rod the shaft's joints, return the true loads on the catheter now.
+
+        The knob and transmission states (and the tip map) advance at the tip rate, as in
+        ``CatheterSim``; between their steps the shaft follows the handler's T rigidly. The rod's
+        samples (every dt) are joined linearly, one sample late, so the loads are continuous."""
+        sim = self.map
+        if self._map_next is None or now >= self._map_next:
+            sim.step(q)
+            self._shaft_offset_mm = sim.shaft_T_mm - q.T_mm
+            self._shaft = self.environment.shaft_forces(q, qd)
+            self._shaft_introducer = self.environment.introducer.forces(qd)
+            self._map_next = (now if self._map_next is None else self._map_next) + self.period_s
+            if self._map_next <= now:
+                self._map_next = now + self.period_s
+        shaft_T = q.T_mm + self._shaft_offset_mm
+        if self._rest_axial_cm is None:
+            self._rest_axial_cm = float((sim.position_cm - self._frame.base_origin_cm(sim.shaft_T_mm)) @ self._axis)
+        self.joints = q
+        if self.rod is not None:
+            self.rod.put(now, shaft_T, sim.shaft_R_deg, sim.tip_angle_deg, qd.T_mm)
+            sample = self.rod.latest()
+            fresh = sample is not None and self.rod.error is None and now - sample["input_t"] <= self.max_age_s
+        else:
+            sample, fresh = None, False
+        t_int, r_int = self.environment.introducer.forces(qd)  # velocity-dependent: every tick
+        shaft = Forces(self._shaft.T_n - self._shaft_introducer[0] + t_int,
+                       self._shaft.R_mnm - self._shaft_introducer[1] + r_int, self._shaft.B_mnm)
+        if fresh:
+            if self.source != SOURCE_ROD_MODEL:
+                self.source = SOURCE_ROD_MODEL
+            if self._sample is None or sample.data[0] != self._sample.data[0]:
+                self._previous, self._sample = self._sample, sample
+            self.rod_ticks += 1
+            tip_t, tip_r = self._joined(now)
+            self.tip_force_n = tuple(float(v) for v in sample.vector("wall_fx_n"))
+        else:
+            if self.source == SOURCE_ROD_MODEL:
+                self.fallbacks += 1
+            self.source = SOURCE_TIP_MAP
+            self.fallback_ticks += 1
+            tip_axial_mm = shaft_T + 10.0 * (float((sim.position_cm - self._frame.base_origin_cm(
+                sim.shaft_T_mm)) @ self._axis) - self._rest_axial_cm)
+            tip_t = self.environment.quasi_static_tip_force_n(tip_axial_mm, qd.T_mm)
+            tip_r = 0.0
+            self.tip_force_n = tuple(float(v) for v in tip_t * self._axis)
+        self.true_force = Forces(shaft.T_n + tip_t, shaft.R_mnm + tip_r, shaft.B_mnm)
+        return self.true_force
+
+    def _joined(self, now: float) -> tuple[float, float]:
+        """(axial force N, axial torque mN·m) at the base, joined linearly between the last two samples."""
+        new, old = self._sample, self._previous
+        if old is None:
+            return new["base_force_axial_n"], new["base_torque_axial_mnm"]
+        span = new["input_t"] - old["input_t"]
+        w = 1.0 if span <= 0 else min(1.0, max(0.0, (now - new["input_t"]) / span))
+        return tuple(old[k] + w * (new[k] - old[k]) for k in ("base_force_axial_n", "base_torque_axial_mnm"))
+
+    def friction_jump(self) -> tuple[float, float, float]:
+        """Force steps a velocity reversal makes (port units: N, N·m): twice the introducer's and the
+        lumen's Coulomb friction (its full inserted length), and the wall's friction at a 2 N push."""
+        env = self.environment
+        t = 2.0 * (env.introducer.coulomb_n + env.lumen.coulomb_n_per_m * 0.2)
+        r = 2.0 * (env.introducer.rotation_coulomb_mnm + env.lumen.rotation_coulomb_mnm_per_m * 0.2) * 1e-3
+        return t + 2.0 * env.wall.friction_coefficient * 2.0, r, 0.0
+
+    # ---------------------------------------------------------------- the site's side (tip stream, status)
+    def maybe_step(self, now: float, measured: Joints) -> bool:
+        """True when a tip sample is due (the state was advanced by :meth:`loads` this tick)."""
+        if self._next is None:
+            self._next = now
+        if now < self._next:
+            return False
+        self._next += self.period_s
+        if self._next <= now:  # fell behind (a long tick): resynchronize instead of bursting
+            self._next = now + self.period_s
+        self.steps += 1
+        return True
+
+    def tip(self) -> tuple[np.ndarray, np.ndarray, float]:
+        if self.source == SOURCE_ROD_MODEL and self._sample is not None:
+            s = self._sample
+            return s.vector("tip_x_cm"), s.vector("dir_x"), s["tip_angle_deg"]
+        return self.map.position_cm, self.map.direction, self.map.tip_angle_deg
+
+    def message(self, session_id: str, seq: int, now: float, command_seq: int) -> TipState:
+        p, d, angle = self.tip()
+        return TipState(session_id=session_id, seq=seq, t_send=now, position_cm=tuple(float(v) for v in p),
+                        direction=tuple(float(v) for v in d), tip_angle_deg=float(angle), measured=self.joints,
+                        command_seq=command_seq, contact_force_n=self.tip_force_n, source=self.source)
+
+    def centerline_cm(self) -> np.ndarray | None:
+        """The rod's solved nodes in the world frame (cm), None while the tip map stands in."""
+        if self.source != SOURCE_ROD_MODEL or self._sample is None:
+            return None
+        s = self._sample
+        return rod_nodes_to_world_cm(self._frame, s["T_mm"], s["R_deg"], s.nodes_m())
+
+    def status(self) -> dict:
+        p, _d, angle = self.tip()
+        s = self._sample
+        return {"position_cm": [round(float(v), 4) for v in p], "tip_angle_deg": round(float(angle), 3),
+                "rate_hz": self.rate_hz, "source": self.source, "fallbacks": self.fallbacks,
+                "fallback_ticks": self.fallback_ticks, "rod_ticks": self.rod_ticks,
+                "contact_force_n": [round(v, 4) for v in self.tip_force_n],
+                "rod_realtime_factor": None if s is None or not math.isfinite(s["realtime_factor"])
+                else round(s["realtime_factor"], 3),
+                "rod_error": None if self.rod is None else self.rod.error}
+
+    def summary(self) -> dict:
+        return {**self.map.summary(), **self.status(), "rod_steps": 0 if self.rod is None else self.rod.steps}
+
+    def close(self) -> None:
+        if self.rod is not None:
+            self.rod.close()
+
+
+class RodShape:
+    """Shape source: the rod's nodes while it is live, else the tip map's curve (follower_site.shape)."""
+
+    def __init__(self, catheter: LiveCatheter, fallback):
+        self.catheter = catheter
+        self.fallback = fallback
+        self.node_count = catheter.node_count or fallback.node_count
+
+    @property
+    def source(self) -> str:
+        return self.catheter.source
+
+    def centerline_cm(self) -> np.ndarray | None:
+        points = self.catheter.centerline_cm()
+        return points if points is not None else self.fallback.centerline_cm()
