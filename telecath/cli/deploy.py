@@ -13,7 +13,9 @@ from pathlib import Path
 
 from telecath.core.errors import UserError
 from transport.deployment.key_space import ROLES
-from transport.deployment.layout import DEFAULT_DAYS, DeploymentPlan, RouterEndpoint, init_deployment
+from transport.deployment.layout import DEFAULT_CA_DAYS, DEFAULT_DAYS, DeploymentPlan, RouterEndpoint, init_deployment, reissue_identity
+from transport.deployment import certificates
+from transport.deployment.zenoh_configs import LINKS
 
 PROTOCOL_DOC = Path(__file__).resolve().parents[2] / "docs" / "protocol.md"  # in a source checkout
 
@@ -27,11 +29,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     init.add_argument("--session", required=True, metavar="S[,S2...]",
                       help="session name(s) the deployment serves (identities are per session: master.S...)")
     init.add_argument("--router", action="append", required=True, metavar="tls/HOST:PORT",
-                      help="the router as the sites reach it (HOST goes into its certificate); repeat for a second "
-                           "router (one per hospital), which connects to the first")
+                      help="the router as the sites reach it (HOST goes into its certificate; quic/HOST:PORT with "
+                           "--link quic); repeat for a second router (one per hospital), which connects to the first")
     init.add_argument("--roles", default=",".join(ROLES), metavar="ROLES",
                       help=f"identities to issue per session (default {','.join(ROLES)})")
     init.add_argument("--days", type=int, default=DEFAULT_DAYS, help=f"certificate lifetime (default {DEFAULT_DAYS})")
+    init.add_argument("--ca-days", type=int, default=DEFAULT_CA_DAYS,
+                      help=f"the CA's lifetime, at least --days (default {DEFAULT_CA_DAYS}): identities are "
+                           "renewed under it with deploy reissue until it expires")
     init.add_argument("--bind", default="0.0.0.0", metavar="ADDRESS",
                       help="address the routers listen on (default 0.0.0.0: every interface)")
     init.add_argument("--san", action="append", default=[], metavar="HOST",
@@ -39,6 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     init.add_argument("--install-path", metavar="PATH",
                       help="where DIR will be on the machines (e.g. /etc/telecath): the configs name files there "
                            "(default: DIR's absolute path)")
+    init.add_argument("--link", choices=LINKS, default="tls",
+                      help="the link protocol of every config: tls (TCP) or quic (UDP; the control streams' "
+                           "samples as QUIC datagrams, no head-of-line blocking; docs/deployment.md) (default tls)")
     init.add_argument("--force", action="store_true", help="replace an existing deployment in DIR")
     init.add_argument("--json", action="store_true", help="print the manifest as one JSON line")
     check = sub.add_parser("check", help="validate a deployment directory",
@@ -48,6 +56,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     check.add_argument("--protocol", metavar="FILE.md",
                        help="docs/protocol.md to check the ACL's coverage against (default: the checkout's, if any)")
     check.add_argument("--json", action="store_true", help="print the findings as one JSON line")
+    reissue = sub.add_parser("reissue", help="a new key and certificate for one identity, under the existing CA",
+                             description="re-issue one identity's key and certificate, signed by DIR's CA (needs "
+                                         "DIR/ca.key): the same common name and paths, so every config stays valid; "
+                                         "for rotation (docs/deployment.md)")
+    reissue.add_argument("directory", metavar="DIR")
+    reissue.add_argument("identity", metavar="ROLE",
+                         help="the identity: a role with one identity here (master) or a common name (master.lab1)")
+    reissue.add_argument("--days", type=int, help="lifetime of the new certificate (default: the deployment's)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -55,7 +71,9 @@ def run(args: argparse.Namespace) -> int:
         return _init(args)
     if args.deploy_command == "check":
         return _check(args)
-    raise UserError("deploy: give an action: init DIR ... or check DIR")
+    if args.deploy_command == "reissue":
+        return _reissue(args)
+    raise UserError("deploy: give an action: init DIR ..., check DIR or reissue DIR ROLE")
 
 
 def _init(args: argparse.Namespace) -> int:
@@ -63,14 +81,15 @@ def _init(args: argparse.Namespace) -> int:
         sessions=tuple(s.strip() for s in args.session.split(",") if s.strip()),
         routers=tuple(RouterEndpoint.parse(r) for r in args.router),
         roles=tuple(r.strip() for r in args.roles.split(",") if r.strip()),
-        days=args.days, bind=args.bind, extra_hosts=tuple(args.san))
+        days=args.days, ca_days=args.ca_days, bind=args.bind, extra_hosts=tuple(args.san), link=args.link)
     directory = Path(args.directory)
     manifest = init_deployment(directory, plan, force=args.force,
                                install_path=Path(args.install_path) if args.install_path else None)
     if args.json:
         print(manifest.to_json().replace("\n", "").replace("  ", ""))
         return 0
-    print(f"deployment for session(s) {', '.join(manifest.sessions)} written to {directory}:")
+    print(f"deployment for session(s) {', '.join(manifest.sessions)} over {manifest.link} "
+          f"({', '.join(manifest.routers)}) written to {directory}:")
     for identity in manifest.identities:
         print(f"  {identity.common_name:<24} {identity.config:<22} {identity.certificate}")
     print(f"  CA: {directory / 'ca.pem'} (ca.key: keep it offline; it signs new identities)")
@@ -105,3 +124,18 @@ def _check(args: argparse.Namespace) -> int:
         print(f"{args.directory}: {'OK' if report.ok else f'{len(report.errors)} problem(s)'}"
               + (f", {len(report.warnings)} warning(s)" if report.warnings else ""))
     return 0 if report.ok else 1
+
+
+def _reissue(args: argparse.Namespace) -> int:
+    directory = Path(args.directory)
+    identity, pair = reissue_identity(directory, args.identity, days=args.days)
+    expires = pair.certificate.not_valid_after_utc
+    ca = certificates.read_certificate(directory / "ca.pem", "CA")
+    if expires >= ca.not_valid_after_utc:
+        print(f"note: the lifetime is cut at the CA's own expiry ({expires:%Y-%m-%d}); after it, make a new "
+              "deployment (telecath deploy init)")
+    print(f"{identity.common_name}: new key and certificate {directory / identity.certificate} (serial "
+          f"{pair.certificate.serial_number:x}, valid until {expires:%Y-%m-%d %H:%M} UTC); {identity.config} unchanged")
+    print(f"copy {identity.certificate} and {identity.key} to that identity's machine and restart its process; "
+          "the old certificate stays valid until it expires (there is no revocation list)")
+    return 0

@@ -136,9 +136,11 @@ def test_preflight_names_the_file_and_the_problem(deployment, tmp_path):
     for message, tls in cases.items():
         with pytest.raises(UserError, match=message):
             preflight(tls, "--config x")
-    past = dt.datetime.now(dt.timezone.utc) + dt.timedelta(days=400)
-    with pytest.raises(UserError, match=r"--config x: root_ca_certificate .*ca.pem: expired on"):
+    past = dt.datetime.now(dt.timezone.utc) + dt.timedelta(days=400)  # the identities' 365 days are over
+    with pytest.raises(UserError, match=r"--config x: connect_certificate: .*master.lab1.pem: expired on"):
         preflight(settings(), "--config x", now=past)
+    with pytest.raises(UserError, match=r"--config x: root_ca_certificate .*ca.pem: expired on"):
+        preflight(settings(), "--config x", now=past + dt.timedelta(days=3650))  # and the CA's 3650
     other = certificates.issue(certificates.create_ca("other", 5), "master.lab1", 5)
     certificates.write_key_pair(other, tmp_path / "o.key", tmp_path / "o.pem")
     with pytest.raises(UserError, match=r"o.pem: does not chain to the root CA"):
@@ -178,7 +180,7 @@ def test_deploy_cli_init_refuses_an_existing_directory_and_check_exits_1_on_prob
 
 @pytest.mark.parametrize("argv, message", [
     (["--router", "tcp/1.2.3.4:7447"], "--router: expected tls/HOST:PORT"),
-    (["--router", "tls/1.2.3.4:99999"], "is not a TCP port"),
+    (["--router", "tls/1.2.3.4:99999"], "is not a port number"),
     (["--router", "tls/h:7447", "--roles", "master,pilot"], "--roles: expected a comma-separated subset"),
     (["--router", "tls/h:7447", "--days", "0"], "--days: must be 1-3650"),
 ])

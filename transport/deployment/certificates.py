@@ -81,6 +81,16 @@ def subject_alternative_names(hosts: list[str] | tuple[str, ...]) -> list[x509.G
     return names
 
 
+def hosts_of(certificate: x509.Certificate) -> list[str]:
+    """The DNS names and IP addresses of ``certificate``'s subject alternative names (the inverse of
+    :func:`subject_alternative_names`)."""
+    try:
+        sans = certificate.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    except x509.ExtensionNotFound:
+        return []
+    return [*sans.get_values_for_type(x509.DNSName), *(str(a) for a in sans.get_values_for_type(x509.IPAddress))]
+
+
 def issue(ca: KeyPair, common_name: str, days: int, hosts: list[str] | tuple[str, ...] = (),
           now: dt.datetime | None = None) -> KeyPair:
     """A leaf key + certificate signed by ``ca``; ``hosts`` become its subject alternative names.

@@ -4,7 +4,8 @@ Findings, not exceptions: every problem is reported at once, each naming its fil
 - every file of the manifest is present; private keys are not readable by group or others;
 - every certificate chains to the deployment's CA, is valid now and matches its key
   (a warning when it expires within 30 days);
-- every config names the files of its own identity and connects to / listens on tls only;
+- every config names the files of its own identity and connects to / listens on the manifest's
+  link only (tls, or quic);
 - each router's access control grants exactly its key-space rows to each site identity, nothing
   to observers but reading, and covers every row of the key-space table of docs/protocol.md.
 """
@@ -22,9 +23,9 @@ import zenoh
 from telecath.core.errors import UserError
 from transport.deployment import certificates
 from transport.deployment.key_space import KEY_SPACE, ROLES, grants_of, parse_protocol_table, uncovered
-from transport.deployment.layout import Identity, Manifest
+from transport.deployment.layout import MANIFEST, Identity, Manifest
 from transport.deployment.tls_files import EXPIRY_WARNING_DAYS, TlsSettings
-from transport.deployment.zenoh_configs import WRITE_MESSAGES, common_name
+from transport.deployment.zenoh_configs import LINKS, WRITE_MESSAGES, common_name
 
 
 @dataclass
@@ -44,6 +45,8 @@ def check_deployment(directory: Path, protocol_markdown: str | None = None,
     directory = Path(directory)
     report = Report()
     manifest = Manifest.load(directory)
+    if manifest.link not in LINKS:
+        report.errors.append(f"{directory / MANIFEST}: link {manifest.link!r} is not one of {', '.join(LINKS)}")
     ca = _load_ca(directory / manifest.ca_certificate, report, now)
     for identity in manifest.identities:
         _check_identity(directory, manifest, identity, ca, report, now)
@@ -136,11 +139,14 @@ def _check_config(directory: Path, manifest: Manifest, identity: Identity, repor
         report.errors.append(f"{path}: enable_mtls is not true")
     endpoint_key = "listen/endpoints" if identity.role == "router" else "connect/endpoints"
     endpoints = json.loads(conf.get_json(endpoint_key))
-    plain = [ep for ep in (endpoints if isinstance(endpoints, list) else []) if not str(ep).startswith("tls/")]
-    if plain or not endpoints:
-        report.errors.append(f"{path}: {endpoint_key} should be tls endpoints only, got {endpoints}")
-    if json.loads(conf.get_json("transport/link/protocols") or "null") != ["tls"]:
-        report.errors.append(f"{path}: transport.link.protocols should be [\"tls\"] (no plain tcp link)")
+    link = manifest.link
+    other = [ep for ep in (endpoints if isinstance(endpoints, list) else []) if not str(ep).startswith(f"{link}/")]
+    if other or not endpoints:
+        report.errors.append(f"{path}: {endpoint_key} should be {link} endpoints only (the manifest's link), "
+                             f"got {endpoints}")
+    if json.loads(conf.get_json("transport/link/protocols") or "null") != [link]:
+        report.errors.append(f"{path}: transport.link.protocols should be [\"{link}\"] (the manifest's link; "
+                             "no plain tcp or udp link)")
 
 
 def _access_control(path: Path, report: Report) -> dict | None:

@@ -1,5 +1,5 @@
-"""Zenoh JSON5 configs of a deployment: routers (TLS listener, mutual TLS, access control with
-default deny) and one client config per identity (mutual TLS with its own certificate).
+"""Zenoh JSON5 configs of a deployment: routers (TLS or QUIC listener, mutual TLS, access control
+with default deny) and one client config per identity (mutual TLS with its own certificate).
 
 Pure: dicts in, text out; :mod:`transport.deployment.layout` decides the paths. The ACL is built
 from :data:`transport.deployment.key_space.KEY_SPACE`:
@@ -37,6 +37,19 @@ def common_name(role: str, session: str) -> str:
 def router_common_name(index: int, sessions: tuple[str, ...]) -> str:
     """``router.lab1`` for the first router, ``router2.lab1`` for the second..."""
     return f"router{'' if index == 0 else index + 1}.{sessions[0]}"
+
+
+LINKS = ("tls", "quic")
+# QUIC with mixed reliability (verified with eclipse-zenoh 1.10.2): best-effort samples (the control
+# streams) travel as QUIC datagrams, reliable traffic on a QUIC stream of the same connection, so a
+# lost packet delays nothing behind it (docs/deployment.md, "TCP, TLS, UDP, QUIC").
+QUIC_ENDPOINT_OPTIONS = "?mixed_rel=1"
+
+
+def link_endpoint(link: str, host: str, port: int) -> str:
+    """The Zenoh endpoint of ``host:port`` over ``link`` (``tls`` or ``quic``); IPv6 hosts bracketed."""
+    host = f"[{host}]" if ":" in host and not host.startswith("[") else host
+    return f"{link}/{host}:{port}" + (QUIC_ENDPOINT_OPTIONS if link == "quic" else "")
 
 
 @dataclass(frozen=True)
@@ -99,27 +112,29 @@ def _tls(files: TlsFiles, listen: bool, connect: bool) -> dict:
     return tls
 
 
-def router_config(listen: tuple[str, ...], files: TlsFiles, acl: dict, connect: tuple[str, ...] = ()) -> dict:
-    """A router that listens on ``listen`` (tls), requires a client certificate from the deployment's
-    CA, and (router-to-router) connects to ``connect`` with its own certificate."""
+def router_config(listen: tuple[str, ...], files: TlsFiles, acl: dict, connect: tuple[str, ...] = (),
+                  link: str = "tls") -> dict:
+    """A router that listens on ``listen`` (``link`` endpoints), requires a client certificate from the
+    deployment's CA, and (router-to-router) connects to ``connect`` with its own certificate."""
     return {
         "mode": "router",
         "listen": {"endpoints": list(listen)},
         "connect": {"endpoints": list(connect)},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {"link": {"protocols": ["tls"], "tls": _tls(files, listen=True, connect=bool(connect))}},
+        "transport": {"link": {"protocols": [link], "tls": _tls(files, listen=True, connect=bool(connect))}},
         "access_control": acl,
     }
 
 
-def client_config(connect: tuple[str, ...], files: TlsFiles) -> dict:
-    """A client of the router(s) in ``connect``, mutual TLS with one identity; it listens on nothing."""
+def client_config(connect: tuple[str, ...], files: TlsFiles, link: str = "tls") -> dict:
+    """A client of the router(s) in ``connect``, mutual TLS with one identity over ``link``; it listens
+    on nothing."""
     return {
         "mode": "client",
         "connect": {"endpoints": list(connect)},
         "listen": {"endpoints": []},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {"link": {"protocols": ["tls"], "tls": _tls(files, listen=False, connect=True)}},
+        "transport": {"link": {"protocols": [link], "tls": _tls(files, listen=False, connect=True)}},
     }
 
 
