@@ -149,6 +149,8 @@ class TipState(msgspec.Struct, kw_only=True):
     measured: Joints = Joints.ZERO
     command_seq: int = 0
     version: int = PROTOCOL_VERSION
+    contact_force_n: tuple[float, float, float] = (0.0, 0.0, 0.0)  # vessel wall on the tip, world frame (N)
+    source: str = "tip_map"  # tip_map | rod_model (follower_site/rod_worker.py)
 
 
 class CatheterShape(msgspec.Struct, kw_only=True):

@@ -148,31 +148,56 @@ class ContactRun:
     hiccup_ticks: int = 5  # how many ticks a stall skips
     hiccup_sites: tuple[str, ...] = ("master", "follower")  # which loops stall
     watchdog_s: float = 0.1
+    follower_device: str = "lag"  # lag (the first-order lag) | mechanism (handler + feeder, sensed loads)
+    wall: str = "tissue"  # tissue (sim.tissue, on the joint) | vessel (sim.vessel, on the catheter model)
+    rod: str = "inline"  # with --wall vessel: inline (the live rod on this clock) | off (the tip map only)
 
 
 def contact_sites(run: ContactRun) -> LockstepSites:
     """The contact experiment's parts: the impedance hand on the simulated master, the lag follower
     against the tissue wall, both cores as ``telecath master|follower`` build them."""
     master_device = HapticMasterDevice(ImpedanceOperator(ContactScript(wall_mm=run.wall_mm)))
-    follower_device = ContactFollowerDevice(ContactEnvironment(
-        wall=TissueWall(position_mm=run.wall_mm, stiffness_n_per_m=run.wall_stiffness)))
+    follower_device = contact_follower_device(run)
     master = MasterCore(LOCKSTEP_SESSION_ID, MasterCoreConfig(rate_hz=run.rate_hz, coupling=run.coupling,
                                                               coupling_params=run.params, rate_limit=True))
-    haptics = FollowerHaptics(run.coupling, rate_hz=run.rate_hz, params=run.params, record=True,
-                              servo_response=follower_device.step_fraction)
-    follower = FollowerCore(FollowerCoreConfig(safety=gate_config(run.m2f, run.watchdog_s)), haptics=haptics)
+    haptics = FollowerHaptics.for_device(run.coupling, follower_device, run.rate_hz, run.params, record=True)
+    follower = FollowerCore(FollowerCoreConfig(safety=gate_config(run.m2f, run.watchdog_s)), haptics=haptics,
+                            mechanism=run.follower_device == "mechanism")
     return LockstepSites(master, master_device, follower, follower_device, Channel(run.m2f, run.seed),
                          Channel(run.f2m, run.seed + 1), nominal_rtt(run.m2f, run.f2m, run.rate_hz))
 
 
+def contact_follower_device(run: ContactRun) -> FollowerDevice:
+    """The lag follower against the tissue wall, or the mechanism in the vessel (``follower_device``, ``wall``)."""
+    if run.follower_device == "lag" and run.wall == "tissue":
+        return ContactFollowerDevice(ContactEnvironment(
+            wall=TissueWall(position_mm=run.wall_mm, stiffness_n_per_m=run.wall_stiffness)))
+    if run.follower_device == "mechanism" and run.wall == "vessel":
+        from follower_site.vessel_device import live_catheter, vessel_environment, vessel_mechanism
+
+        catheter = live_catheter(vessel_environment(run.wall_mm, run.wall_stiffness), rod=run.rod)
+        return vessel_mechanism(catheter, seed=run.seed)
+    raise ValueError(f"contact: follower {run.follower_device!r} with wall {run.wall!r} is not a combination "
+                     "(lag + tissue, mechanism + vessel)")
+
+
 def simulate_contact(run: ContactRun = ContactRun()) -> tuple[dict, dict]:
-    """Run the contact script; returns (master trace, follower trace) as dicts of arrays."""
+    """Run the contact script; returns (master trace, follower trace) as dicts of arrays. With a device
+    that knows its true loads (the mechanism) the follower trace adds ``true_T``, ``true_R``, ``true_B``."""
     sites = contact_sites(run)
     master_rows: list[tuple] = []
     sites.after_master = lambda now: master_rows.append(trace_row(now, sites.master_device, sites.master))
+    true_jf = getattr(sites.follower_device, "true_jf", None)
+    true_rows: list[tuple] = []
+    if true_jf is not None:
+        sites.after_follower = lambda now: true_rows.append(true_jf().as_tuple())
     sites.run(run.duration_s, run.rate_hz, run.follower_phase,
               Stalls(run.hiccup_prob, run.hiccup_ticks, run.hiccup_sites), seed=run.seed + 2)
     m = np.asarray(master_rows, dtype=float)
     f = np.asarray(sites.follower.haptics.trace, dtype=float)
-    return ({name: m[:, i] for i, name in enumerate(MASTER_TRACE_FIELDS)},
-            {name: f[:, i] for i, name in enumerate(TRACE_FIELDS)})
+    follower = {name: f[:, i] for i, name in enumerate(TRACE_FIELDS)}
+    if true_rows:
+        true = np.asarray(true_rows, dtype=float)
+        follower.update({f"true_{d}": true[:, i] for i, d in enumerate("TRB")})
+    sites.follower_device.close()
+    return ({name: m[:, i] for i, name in enumerate(MASTER_TRACE_FIELDS)}, follower)
