@@ -1,8 +1,11 @@
-"""``telecath board-emulator``: a simulated board behind a pseudo-terminal, speaking the serial
-protocol (docs/serial.md), so a site's serial driver can be run without hardware:
+"""``telecath board-emulator``: a simulated board behind a pseudo-terminal or on an existing serial
+device, speaking the serial protocol (docs/serial.md), so a site's serial driver can be run without
+hardware:
 
-    telecath board-emulator --board follower --port /tmp/follower.tty &
+    telecath board-emulator --board follower --port /tmp/follower.tty &      # a new pty linked there
     telecath follower --follower-device serial:/tmp/follower.tty ...
+    telecath board-emulator --board follower --port /dev/ttyUSB0 --baud 1000000   # a device: the host at
+                                                                     # the other end of a null-modem cable
 
 It prints one JSON line ``{"event": "ready", "path": ..., "port": ...}`` on stdout (then
 ``stalled``, ``resumed``, ``unplugged``, ``replugged`` as they happen) and runs until Ctrl-C or
@@ -20,17 +23,22 @@ import threading
 
 from telecath.core.errors import UserError
 from telecath.core.units import parse_duration, parse_float
+from transport.serial.port import DEFAULT_BAUD
 
 BOARDS = ("follower", "master")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--board", required=True, choices=BOARDS, help="which board to emulate")
-    parser.add_argument("--pty", action="store_true", default=True,
-                        help="serve on a new pseudo-terminal (the default and, for now, the only line)")
-    parser.add_argument("--port", metavar="PATH",
-                        help="a stable path (symlink) to the pseudo-terminal, kept across --unplug (default: print "
-                             "the /dev/pts path only)")
+    parser.add_argument("--pty", action="store_true",
+                        help="serve on a new pseudo-terminal (the default without --port; with --port PATH, PATH "
+                             "must not exist yet)")
+    parser.add_argument("--port", metavar="PATH|DEV",
+                        help="a path that does not exist: a symlink to the new pseudo-terminal, kept across --unplug; "
+                             "an existing serial device or pty (e.g. /dev/ttyUSB0, one end of a socat pair): serve on "
+                             "it (default: a new pty, its /dev/pts path printed)")
+    parser.add_argument("--baud", default=str(DEFAULT_BAUD), metavar="N",
+                        help=f"--port DEV: the line's baud rate (default {DEFAULT_BAUD}; a pty has none)")
     parser.add_argument("--rate", default="1000", metavar="HZ", help="board tick and state rate (default 1000)")
     parser.add_argument("--duration", metavar="SECONDS", help="stop after this long (default: until Ctrl-C)")
     g = parser.add_argument_group("faults (both directions; times from the host's first frame)")
@@ -38,7 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--drop-bytes", default="0", metavar="P", help="lose each byte with this probability (e.g. 1e-4)")
     g.add_argument("--stall", metavar="DURATION@TIME", help="freeze the board for DURATION at TIME (e.g. 200ms@5s)")
     g.add_argument("--unplug", metavar="DURATION[@TIME]",
-                   help="pull the port for DURATION at TIME (default at 5 s; e.g. 8s); needs --port")
+                   help="pull the port for DURATION at TIME (default at 5 s; e.g. 8s); needs --port (on a device: "
+                        "the board powers off, silent, and the device stays open)")
     g.add_argument("--seed", default="0", metavar="N", help="seed of the bit errors and byte loss (default 0)")
     f = parser.add_argument_group("follower board")
     f.add_argument("--stroke-mm", metavar="MM", help="feeder cart stroke: must match the follower site's")
@@ -100,18 +109,29 @@ def _event(name: str, **fields) -> None:
         print(f"telecath board-emulator: {fields['board']} board on {fields['port']}; Ctrl-C to stop", file=sys.stderr)
 
 
+def _baud(text: str) -> int:
+    try:
+        baud = int(text)
+    except ValueError:
+        baud = 0
+    if baud <= 0:
+        raise UserError(f"--baud: expected a positive whole number, got {text!r}")
+    return baud
+
+
 def run(args: argparse.Namespace) -> int:
-    from transport.serial.pty_board import BoardRuntime, PtyLine
+    from transport.serial.pty_board import BoardRuntime, line_for
 
     rate = parse_float(args.rate, "--rate", 1.0, 20000.0, unit="Hz")
     duration = parse_duration(args.duration, "--duration") if args.duration else None
     faults = _faults(args)
+    line = line_for(args.port, args.pty, _baud(args.baud))
     model = _model(args, rate)
     stop = threading.Event()
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, lambda *_: stop.set())
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    runtime = BoardRuntime(model, PtyLine(args.port), faults, on_event=_event)
+    runtime = BoardRuntime(model, line, faults, on_event=_event)
     try:
         runtime.run(stop, duration)
     except FileExistsError as exc:

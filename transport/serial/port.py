@@ -8,6 +8,10 @@ read or write error (EIO when a USB board is unplugged, the port closed) closes 
 thread then tries to reopen the same path every ``REOPEN_INTERVAL_S``. Each (re)open sends a
 delimiter and a Ping: the link is ``connected`` only once the board has answered with the right
 board kind, and ``connection`` counts those handshakes (a driver notices a reconnection by it).
+A board that restarts behind a port that stays open (a UART cable or a USB bridge chip that stays
+powered: a watchdog or brown-out reset) is noticed by its clock: a state whose board clock went
+backwards, or leapt further ahead than the host's time since the last state, is a power cycle; the
+link drops to not connected (a disconnect) and handshakes again, as after an unplug.
 """
 
 from __future__ import annotations
@@ -36,6 +40,8 @@ REOPEN_INTERVAL_S = 0.1
 PING_INTERVAL_S = 0.25  # the handshake ping is repeated until answered
 READ_TIMEOUT_S = 0.02
 HANDSHAKE_TIMEOUT_S = 2.0
+BOARD_CLOCK_WRAP_US = 1 << 32
+BOARD_CLOCK_LEAP_S = 10.0  # a board clock ahead of the host's elapsed time by more than this: it restarted
 _SPEC = re.compile(r"^serial:(?P<path>[^,]+)(?P<options>(,[a-z_]+=[^,]*)*)$")
 
 
@@ -124,6 +130,7 @@ class SerialLink:
         self._nonce = 0
         self._ping_at = 0.0
         self._last_board_seq: int | None = None
+        self._last_board_time: tuple[int, float] | None = None  # (board_time_us, host arrival time)
         self.counts: dict[str, int] = dict.fromkeys(
             ("frames_tx", "states", "lost_frames", "unknown_type", "bad_length", "responses_dropped", "write_errors",
              "writes_while_down", "disconnects", "reconnects", "stale"), 0)
@@ -153,6 +160,7 @@ class SerialLink:
     def _attach(self, port: serial.Serial) -> None:
         self._port = port
         self._last_board_seq = None
+        self._last_board_time = None
         try:
             port.reset_input_buffer()
         except (serial.SerialException, OSError):
@@ -255,6 +263,9 @@ class SerialLink:
                 continue
             self._count_seq(frame.seq)
             if isinstance(message, self.state_type):
+                if self._board_restarted(message.board_time_us, t):
+                    self._lost_board()
+                    continue
                 if self.connected:
                     self.counts["states"] += 1
                     with self._cond:
@@ -272,6 +283,27 @@ class SerialLink:
                         self.counts["responses_dropped"] += 1
                     self._responses.append(message)
                     self._cond.notify_all()
+
+    def _board_restarted(self, board_time_us: int, t: float) -> bool:
+        """Whether a state's board clock (µs, wraps at 2^32) says the board restarted since the last state."""
+        last, self._last_board_time = self._last_board_time, (board_time_us, t)
+        if last is None:
+            return False
+        ahead_us = (board_time_us - last[0]) % BOARD_CLOCK_WRAP_US
+        if ahead_us >= BOARD_CLOCK_WRAP_US // 2:
+            return True  # backwards
+        return ahead_us > ((t - last[1]) + BOARD_CLOCK_LEAP_S) * 1e6
+
+    def _lost_board(self) -> None:
+        """The board restarted behind an open port: as after an unplug, no state until a new handshake."""
+        with self._cond:
+            if self.connected:
+                self.counts["disconnects"] += 1
+            self.connected = False
+            self._latest = None
+            self._last_board_time = None
+            self._ping_at = 0.0  # handshake at once
+            self._cond.notify_all()
 
     def _count_seq(self, seq: int) -> None:
         last = self._last_board_seq

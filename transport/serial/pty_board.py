@@ -1,11 +1,16 @@
-"""A board emulator's side of the line: a pseudo-terminal, the protocol's framing, a fixed-rate
-board loop and faults on demand (bit errors, lost bytes, a stall, an unplug).
+"""A board emulator's side of the line: a pseudo-terminal or an existing serial device, the
+protocol's framing, a fixed-rate board loop and faults on demand (bit errors, lost bytes, a stall,
+an unplug).
 
 The board model (``follower_site.board_emulator``, ``master_site.board_emulator``) answers
-messages and produces its state each tick; this module only moves bytes. The host side opens the
-pty's slave path (or the stable ``link`` symlink to it) with the same driver it uses for a real
-board. An unplug closes the pty (the host's reads fail with EIO, as with a USB board pulled out),
-power-cycles the board model, and after the outage opens a new pty behind the same link path.
+messages and produces its state each tick; this module only moves bytes. On a new pty
+(:class:`PtyLine`) the host opens the pty's slave path (or the stable ``link`` symlink to it) with
+the same driver it uses for a real board; an unplug closes the pty (the host's reads fail with EIO,
+as with a USB board pulled out), power-cycles the board model, and after the outage opens a new pty
+behind the same link path. On an existing device (:class:`DeviceLine`: a USB-serial adapter or a
+null-modem cable to the host's machine, or one end of a pty pair such as socat's) the host is at the
+cable's other end; an unplug cannot pull that cable, so the board powers off: silent, input dropped,
+and it comes back un-homed.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ import errno
 import os
 import re
 import select
+import stat
 import threading
 import time
 import tty
@@ -21,9 +27,11 @@ from dataclasses import dataclass
 from typing import Callable, Protocol
 
 import numpy as np
+import serial
 
 from telecath.core.errors import UserError
 from telecath.core.units import parse_duration
+from transport.serial.port import DEFAULT_BAUD
 from transport.serial.framing import FrameDecoder
 from transport.serial.messages import BoardKind, Error, ErrorCode, Message, MessageError, decode_message, encode_message
 
@@ -148,6 +156,14 @@ class PtyLine:
                 os.close(fd)
         self.master = self._slave = None
 
+    def unplug(self) -> None:
+        """The cable is pulled: the pty goes (the host's reads fail with EIO)."""
+        self.close()
+
+    def replug(self) -> str:
+        """Plugged in again: a new pty behind the same link; its path."""
+        return self.open()
+
     def read(self) -> bytes:
         try:
             return os.read(self.master, 4096)
@@ -167,6 +183,84 @@ class PtyLine:
                 self.tx_overflow_bytes += len(view)
                 return
             view = view[n:]
+
+
+class DeviceLine(PtyLine):
+    """An existing serial device or pty slave at ``path``, opened with pyserial (raw, 8N1, no flow
+    control, ``baud``; exclusive, so two emulators cannot share it); ``master`` is its descriptor."""
+
+    def __init__(self, path: str, baud: int = DEFAULT_BAUD):
+        super().__init__(link=None)
+        self.device_path = path
+        self.baud = baud
+        self._serial = None
+
+    def open(self) -> str:
+        try:
+            self._serial = serial.Serial(self.device_path, self.baud, timeout=0, write_timeout=0, exclusive=True)
+        except (serial.SerialException, OSError) as exc:
+            raise UserError(f"--port {self.device_path}: {_device_problem(exc)}") from None
+        self.master = self._serial.fileno()
+        os.set_blocking(self.master, False)
+        self._serial.reset_input_buffer()
+        self.path = self.device_path
+        return self.path
+
+    def close(self) -> None:
+        if self._serial is not None:
+            self._serial.close()
+        self._serial = None
+        self.master = None
+
+    def read(self) -> bytes:
+        try:
+            return os.read(self.master, 4096)
+        except BlockingIOError:
+            return b""
+        except OSError as exc:  # EIO: a USB adapter pulled out, or the other end of a pty pair gone
+            raise UserError(f"--port {self.device_path}: the device went away ({exc.strerror})") from None
+
+    def unplug(self) -> None:
+        """The board powers off; the device stays open (closing one end of a pty pair would end it)."""
+
+    def replug(self) -> str:
+        """Powered on again: what arrived while it was off was never received."""
+        self._serial.reset_input_buffer()
+        return self.path
+
+
+def _device_problem(exc: Exception) -> str:
+    text = str(exc)
+    if "Inappropriate ioctl" in text or getattr(exc, "errno", None) == errno.ENOTTY:
+        return "not a serial device or pty (it accepts no terminal settings)"
+    if "lock" in text or "busy" in text.lower():
+        return "busy: another process has it open"
+    if "Permission denied" in text or getattr(exc, "errno", None) == errno.EACCES:
+        return "permission denied (the dialout group, or a udev rule)"
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def line_for(port: str | None, new_pty: bool, baud: int = DEFAULT_BAUD) -> PtyLine:
+    """Where the emulated board talks, from ``--port`` and ``--pty``:
+
+    - no ``--port``: a new pty (its /dev/pts path is printed);
+    - ``--port PATH`` naming nothing (or a dangling symlink, left by a killed emulator): a new pty
+      with a symlink at PATH;
+    - ``--port DEV`` naming a character device (through symlinks: /dev/serial/by-id/...): that device;
+    - anything else is a one-line error."""
+    if port is None:
+        return PtyLine(None)
+    if not os.path.exists(port):  # nothing there, or a dangling link: ours to make
+        if os.path.lexists(port) and not os.path.islink(port):
+            raise UserError(f"--port {port}: exists and is not a device")
+        return PtyLine(port)
+    if not stat.S_ISCHR(os.stat(port).st_mode):
+        raise UserError(f"--port {port}: exists and is not a serial device or pty (give a device, or a path "
+                        "that does not exist for a new pseudo-terminal linked there)")
+    if new_pty:
+        raise UserError(f"--port {port}: is a device; --pty makes a new pseudo-terminal, linked at a path that "
+                        "does not exist yet (leave out --pty to serve on the device)")
+    return DeviceLine(port, baud)
 
 
 class BoardRuntime:
@@ -281,15 +375,16 @@ class BoardRuntime:
         self.on_event("resumed")
 
     def _do_unplug(self, length_s: float, stop: threading.Event) -> None:
-        self.line.close()
+        self.line.unplug()
         self.model.reset()
+        self._seq = 0  # a restarted board numbers its frames from the start
         self._host_since = None
         self.decoder = FrameDecoder()
         self.on_event("unplugged", length_s=length_s)
         stop.wait(length_s)
         self._t0 = self.clock()  # power-on again: the board clock restarts
-        path = self.line.open()
+        path = self.line.replug()
         self.on_event("replugged", path=path, port=self.line.link or path)
 
 
-__all__ = ["BoardModel", "BoardRuntime", "LineFaults", "LineImpairment", "PtyLine", "Spell"]
+__all__ = ["BoardModel", "BoardRuntime", "DeviceLine", "LineFaults", "LineImpairment", "PtyLine", "Spell", "line_for"]
