@@ -25,7 +25,7 @@ from follower_site.haptics import FollowerHaptics
 from follower_site.safety import CommandGate, SafetyConfig, Verdict
 from telecath.core.joints import DOF_NAMES, Forces, Joints
 from telecath.core.machine import ModeHooks, ModeMachine, Transition
-from telecath.core.messages import CouplingPacket, Feedback, MasterCommand, Mode
+from telecath.core.messages import CouplingPacket, Feedback, MasterCommand, Mode, TrackerSample
 from telecath.core.status import HoldEvent, NamedJoints
 
 TRANSITIONS: dict[Mode, frozenset[Mode]] = {
@@ -63,6 +63,7 @@ class FollowerInbox:
     commands: Sequence[tuple[MasterCommand, float]] = ()
     presence: Sequence[tuple[str, bool]] = ()
     rtt_s: float | None = None
+    tracker: Sequence[TrackerSample] = ()  # tip measurements that arrived (closed-loop control)
 
 
 class DeviceCommand(msgspec.Struct, frozen=True):
@@ -86,10 +87,12 @@ class FollowerCore:
     """The follower site's state machine and everything it decides. Pure: times are passed in."""
 
     def __init__(self, config: FollowerCoreConfig = FollowerCoreConfig(), haptics: FollowerHaptics | None = None,
-                 mechanism: bool = False, instance_id: str = ""):
+                 mechanism: bool = False, instance_id: str = "", tip_control=None):
         """haptics: the coupling's follower port (None: setpoints as sent); mechanism: the device
         reports latched faults in its reading and can resume; instance_id: this follower process
-        (random per start: it engages only on commands indexed against it)."""
+        (random per start: it engages only on commands indexed against it); tip_control: a
+        :class:`follower_site.tip_control.TipController` for commands with ``control = "closed"``
+        (None: such commands are followed open loop, by their joint setpoint)."""
         self.config = config
         self.instance_id = instance_id
         self.gate = CommandGate(config.safety, instance_id)
@@ -116,6 +119,9 @@ class FollowerCore:
         self._err_n = 0
         self._feedback_seq = 0
         self._device = _Pending()
+        self.tip_control = tip_control
+        self._tip_target: tuple[float, float, float] | None = None  # of the last applied closed-loop command
+        self._tip_setpoint: Joints | None = None
 
     # ------------------------------------------------------------------ public state
     @property
@@ -158,6 +164,8 @@ class FollowerCore:
                                          coupling_in, reading.measured, reading.force, inbox.rtt_s)
         if self.mechanism:
             self._check_mechanism(now, reading.mechanism_faults)
+        if self.tip_control is not None:
+            setpoint = self._tip_control_step(now, inbox.tracker, reading.measured, setpoint)
         if self.mode == Mode.ENGAGED and setpoint is not None:
             self._device.servo = setpoint
         self._account(reading)
@@ -184,7 +192,28 @@ class FollowerCore:
                     self.machine.go(now, Mode.ENGAGED, f"engage:epoch {cmd.engage_epoch}")
                 setpoint, coupling_in = cmd.setpoint, cmd.coupling
                 self.applied_seq = cmd.seq
+                closed = cmd.control == "closed" and cmd.tip_target_cm is not None
+                self._tip_target, self._tip_setpoint = (cmd.tip_target_cm, cmd.setpoint) if closed else (None, None)
         return setpoint, coupling_in
+
+    @property
+    def control(self) -> str:
+        """open | closed | fallback | lost | waiting: how the follower tracks now (docs/closed_loop.md)."""
+        if self.tip_control is None or self._tip_target is None:
+            return "open"
+        return self.tip_control.state
+
+    def _tip_control_step(self, now: float, samples, measured: Joints, setpoint: Joints | None) -> Joints | None:
+        """Closed loop: the controller's joints replace the setpoint every engaged tick; HOLD when the
+        tracker has been gone past the controller's fallback time."""
+        self.tip_control.observe(now, measured, samples)
+        if self.mode != Mode.ENGAGED or self._tip_target is None:
+            return setpoint
+        out = self.tip_control.step(now, measured, self._tip_target, self._tip_setpoint)
+        if out.state == "lost":
+            self.machine.go(now, Mode.HOLD, "tracker_lost")
+            return None
+        return out.command
 
     def _note_presence(self, presence: Sequence[tuple[str, bool]]) -> None:
         for session_id, alive in presence:
@@ -233,6 +262,8 @@ class FollowerCore:
 
     def _enter_engaged(self, now: float, reason: str) -> None:
         self.hold_since = self.hold_reason = None
+        if self.tip_control is not None:
+            self.tip_control.reset(self._measured)
         if self.mechanism:
             self._device.resume = True
             self.faults = []

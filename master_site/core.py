@@ -68,6 +68,8 @@ class MasterCoreConfig:
     coupling_params: tuple = DEFAULT_PARAMS
     pedal_dofs: tuple[bool, bool, bool] = mapping.PEDAL_DOFS_DEFAULT  # DOFs the pedal clutches (T, R)
     rate_limit: bool = False  # limit the setpoint rate to what the follower accepts (mapping.FOLLOWER_SPEED)
+    control: str = "open"  # open: joint setpoints; closed: tip targets too (docs/closed_loop.md)
+    tip_space: mapping.TipSpace | None = None  # the design kinematics for control = "closed"
 
 
 class MasterReading(msgspec.Struct, frozen=True):
@@ -164,8 +166,14 @@ class MasterCore:
                                 velocity=velocity, engaged=self.sending, clutch=not reading.pedal,
                                 engage_epoch=self.engage_epoch,
                                 coupling=packet_to_wire(self.coupling.kind, self.coupling.packets),
-                                follower_id=self.follower_id)
+                                follower_id=self.follower_id, **self._tip_fields())
         return MasterOutput(command, self._render(now, port_velocity, dt, inbox.rtt_s), self.machine.take_events())
+
+    def _tip_fields(self) -> dict:
+        """Closed-loop commands carry the tip target of the setpoint (tip-space teleoperation)."""
+        if self.config.control != "closed" or self.config.tip_space is None:
+            return {}
+        return {"control": "closed", "tip_target_cm": self.config.tip_space.tip_target(self.setpoint)}
 
     def _take_feedback(self, arrived: Sequence[tuple[Feedback, float]]) -> None:
         """Keep the newest feedback (by seq; a restarted follower, with a new id, starts its seq again).

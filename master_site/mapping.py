@@ -94,3 +94,49 @@ def set_scale(state: MappingState, handle: Joints, dof: int, value: float) -> Ma
     off = list(state.offset.as_tuple())
     off[dof] = state.setpoint.as_tuple()[dof] - value * handle.as_tuple()[dof]
     return replace(state, scale=Joints.of(s), offset=Joints.of(off))
+
+
+# ----------------------------------------------------------------------------- tip space (--control closed)
+@dataclass(frozen=True)
+class TipSpace:
+    """The design (ideal) kinematics that turns a joint setpoint into a tip target, world frame, cm:
+    constant curvature, tip angle = ``gain`` x knob, no gravity, no dead zone (what the operator
+    expects the 1:1 mapping to do; ``sim.catheter.kinematics.CatheterKinematics.ideal_forward``).
+
+    With ``telecath master --control closed`` the handle drives the setpoint as in open loop (scale,
+    clutch/indexing, rate limit), and the command carries ``tip_target(setpoint)``: a handle
+    increment becomes a tip-space increment through this map, and the follower's controller
+    (follower_site/tip_control.py) makes the measured tip follow it."""
+
+    origin_cm: tuple[float, float, float]
+    insertion_axis: tuple[float, float, float]
+    bend_direction: tuple[float, float, float]
+    length_cm: float
+    gain: float  # tip degrees per knob degree
+
+    @classmethod
+    def of(cls, kinematics) -> "TipSpace":
+        """From a ``CatheterKinematics`` (its frame, active length and ideal gain)."""
+        f = kinematics.frame
+        return cls(tuple(float(v) for v in f.origin_cm), tuple(float(v) for v in f.insertion_axis),
+                   tuple(float(v) for v in f.bend_direction), float(kinematics.params.length_m) * 100.0,
+                   float(kinematics.ideal_gain))
+
+    def tip_target(self, setpoint: Joints) -> tuple[float, float, float]:
+        x, b0 = _unit(self.insertion_axis), _unit(self.bend_direction)
+        y = (x[1] * b0[2] - x[2] * b0[1], x[2] * b0[0] - x[0] * b0[2], x[0] * b0[1] - x[1] * b0[0])
+        theta = math.radians(self.gain * setpoint.B_deg)
+        if abs(theta) < 1e-9:
+            lateral, axial = 0.5 * theta * self.length_cm, self.length_cm
+        else:
+            lateral = self.length_cm * (1.0 - math.cos(theta)) / theta
+            axial = self.length_cm * math.sin(theta) / theta
+        r = math.radians(setpoint.R_deg)
+        along = 0.1 * setpoint.T_mm + axial
+        return tuple(o + along * a + lateral * (math.cos(r) * b + math.sin(r) * c)
+                     for o, a, b, c in zip(self.origin_cm, x, b0, y))
+
+
+def _unit(v: tuple[float, float, float]) -> tuple[float, float, float]:
+    n = math.sqrt(sum(c * c for c in v))
+    return tuple(c / n for c in v)

@@ -45,3 +45,11 @@ def session_pattern(session: str) -> str:
 def shape_key(session: str) -> str:
     """The follower's catheter centerline for observers (``CatheterShape``, docs/protocol.md)."""
     return stream_key(session, "follower", "shape")
+
+
+TRACKER = "tracker"  # the tip tracker's "site" chunk (sim/tracker.py; a device bridge publishes there too)
+
+
+def tracker_key(session: str) -> str:
+    """The tip tracker's measurements (``TrackerSample``, docs/protocol.md)."""
+    return stream_key(session, TRACKER, "tip")

@@ -61,6 +61,8 @@ class MasterCommand(msgspec.Struct, kw_only=True):
     version: int = PROTOCOL_VERSION
     coupling: CouplingPacket | None = None  # the master port's coupling values (docs/coupling.md)
     follower_id: str = ""  # the follower process this engage was indexed against (its Feedback.follower_id)
+    tip_target_cm: tuple[float, float, float] | None = None  # tip-space teleoperation: the desired tip (world cm)
+    control: str = "open"  # "open": follow ``setpoint``; "closed": the follower tracks ``tip_target_cm``
 
 
 class FeederState(msgspec.Struct, kw_only=True):
@@ -93,6 +95,7 @@ class FollowerState(msgspec.Struct, kw_only=True):
     hold_since: float | None = None  # follower monotonic time HOLD was entered
     version: int = PROTOCOL_VERSION
     feeder: FeederState | None = None  # the feeder's phase and grippers (None: a device without a feeder)
+    control: str = "open"  # open | closed | fallback (closed loop without a fresh tracker: the model alone)
 
 
 class Feedback(msgspec.Struct, kw_only=True):
@@ -190,6 +193,27 @@ class Transition(msgspec.Struct, frozen=True, kw_only=True):
     version: int = PROTOCOL_VERSION
 
 
+class TrackerSample(msgspec.Struct, kw_only=True):
+    """Tracker -> follower and observers: one tip measurement (``telecath/<s>/tracker/tip``; sim/tracker.py).
+
+    ``t_measured``: when the sensor was sampled, on the follower's monotonic clock (a bridge converts
+    its device's timestamps); ``t_send``: when it was delivered; ``position_cm``: the tip in the
+    follower's world frame (cm); ``rms_mm``: the source's stated 3-D accuracy; ``source``: e.g.
+    ``sim:aurora`` or ``bridge:<device>``."""
+
+    session_id: str
+    seq: int
+    t_send: float
+    t_measured: float
+    position_cm: tuple[float, float, float]
+    rms_mm: float = 0.0
+    source: str = ""
+    version: int = PROTOCOL_VERSION
+
+    def is_finite(self) -> bool:
+        return math.isfinite(self.t_measured) and all(math.isfinite(v) for v in self.position_cm)
+
+
 STREAM_TYPES: dict[str, type] = {
     "command": MasterCommand,
     "state": FollowerState,
@@ -200,8 +224,12 @@ STREAM_TYPES: dict[str, type] = {
     "shape": CatheterShape,
 }
 
+# Streams of a site other than master/follower whose name is taken by another type (site, stream) -> type
+SITE_STREAM_TYPES: dict[tuple[str, str], type] = {("tracker", "tip"): TrackerSample}
+
 _encoder = msgspec.msgpack.Encoder()
 _decoders = {name: msgspec.msgpack.Decoder(t) for name, t in STREAM_TYPES.items()}
+_site_decoders = {key: msgspec.msgpack.Decoder(t) for key, t in SITE_STREAM_TYPES.items()}
 
 
 def encode(message: msgspec.Struct) -> bytes:
@@ -211,3 +239,13 @@ def encode(message: msgspec.Struct) -> bytes:
 def decoder_for(stream: str) -> msgspec.msgpack.Decoder:
     """The typed decoder of a stream; raises ``msgspec.DecodeError``/``ValidationError`` on bad bytes."""
     return _decoders[stream]
+
+
+def message_type(site: str, stream: str) -> type | None:
+    """The Struct of ``telecath/<s>/<site>/<stream>`` (None: not a typed stream)."""
+    return SITE_STREAM_TYPES.get((site, stream)) or STREAM_TYPES.get(stream)
+
+
+def site_decoder_for(site: str, stream: str) -> msgspec.msgpack.Decoder:
+    """The typed decoder of ``<site>/<stream>`` (the tracker's ``tip`` is not the follower's); KeyError if none."""
+    return _site_decoders.get((site, stream)) or _decoders[stream]

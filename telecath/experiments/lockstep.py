@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import heapq
 import random
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -81,6 +81,7 @@ class LockstepSites:
     rtt_s: float  # the round trip the cores are told (s): the nominal one
     after_master: Callable[[float], None] | None = None  # called after each master tick (traces)
     after_follower: Callable[[float], None] | None = None  # called after each follower tick (catheter, traces)
+    tracker: Callable[[float], Sequence] | None = None  # tracker samples delivered by now (closed loop)
 
     def master_tick(self, now: float) -> None:
         device = self.master_device
@@ -92,7 +93,9 @@ class LockstepSites:
             self.after_master(now)
 
     def follower_tick(self, now: float) -> None:
-        out = follower_tick(self.follower, self.follower_device, now, FollowerInbox(self.m2f.receive(now), (), self.rtt_s))
+        samples = self.tracker(now) if self.tracker is not None else ()
+        out = follower_tick(self.follower, self.follower_device, now,
+                            FollowerInbox(self.m2f.receive(now), (), self.rtt_s, samples))
         self.f2m.send(now, out.feedback)
         if self.after_follower is not None:
             self.after_follower(now)

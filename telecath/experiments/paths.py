@@ -105,6 +105,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--jobs", type=int, metavar="N",
                         help="--lockstep: run this many scenario runs at once, one process each (default: the CPU "
                              "count)")
+    g = parser.add_argument_group("closed-loop tip tracking (docs/closed_loop.md)")
+    g.add_argument("--control", choices=("open", "closed"), default="open",
+                   help="open (default): the paper's joint mapping; closed: the master commands tip targets and the "
+                        "follower tracks them from a simulated tracker, reported beside the same runs in open loop "
+                        "(needs --lockstep)")
+    g.add_argument("--tracker-rate", type=float, default=40.0, metavar="HZ",
+                   help="simulated tracker rate, 40-250 (default 40: NDI Aurora)")
+    g.add_argument("--tracker-noise", type=float, default=0.5, metavar="MM", help="tracker noise per axis (default 0.5)")
+    g.add_argument("--tracker-latency", type=float, default=20.0, metavar="MS", help="tracker latency (default 20)")
+    g.add_argument("--tracker-dropout", type=float, default=0.0, metavar="P",
+                   help="chance that a tracker sample is lost (default 0)")
     parser.add_argument("--rate", default=DEFAULT_RATE_HZ, metavar="HZ",
                         help=f"both sites' loop rate (default {DEFAULT_RATE_HZ} Hz: on 2 cores the two 1 kHz loops "
                              "plus this recorder overrun; see docs/experiments.md)")
@@ -451,7 +462,10 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path(f"paths-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
     started = time.monotonic()
-    if args.lockstep:
+    comparison = None
+    if args.control == "closed":
+        results, comparison = _run_closed_loop(args, cells, scenarios, limits, shaft_play, out)
+    elif args.lockstep:
         results = _run_lockstep(lockstep_jobs(args, cells, scenarios, limits, shaft_play), cells, scenarios,
                                 args.jobs or os.cpu_count() or 1)
     else:
@@ -461,6 +475,9 @@ def run(args: argparse.Namespace) -> int:
                                    follower_device=args.follower_device, limits=limits, out=out)
     summary["mode"] = "lockstep" if args.lockstep else "realtime"
     summary["shaft_play"] = shaft_play
+    summary["control"] = args.control
+    if comparison is not None:
+        summary["closed_loop"] = comparison
     figures = report.write_all(out, results, axes, summary, plots=not args.no_plots)
     summary["figures"] = figures
     if args.json:
@@ -477,6 +494,9 @@ def _check_flags(args: argparse.Namespace) -> dict[str, float]:
     profile_from_args(args)
     if parse_duration(args.watchdog, "--watchdog") <= 0:
         raise UserError("--watchdog: must be > 0")
+    if args.control == "closed" and not args.lockstep:
+        raise UserError("--control closed: only with --lockstep for now (the real-time sites do not run the "
+                        "tracker yet; docs/closed_loop.md)")
     if args.jobs is not None:
         if not args.lockstep:
             raise UserError("--jobs: only with --lockstep (the real-time mode runs one scenario at a time)")
@@ -528,6 +548,24 @@ def lockstep_jobs(args: argparse.Namespace, cells: list[dict[str, str]], scenari
     return [LockstepJob(scenario, limits, profile_from_args(cell_args(args, cell)), args.seed, rate, watchdog,
                         args.follower_device, shaft_play["translation_mm"], shaft_play["rotation_deg"])
             for cell in cells for scenario in scenarios]
+
+
+def _run_closed_loop(args, cells, scenarios, limits, shaft_play, out: Path):
+    """``--control closed``: every (cell, scenario) open and closed loop at the comparison's speed; the
+    closed-loop results (the report's) and the comparison (``closed_loop.md``, overlaid figures)."""
+    from dataclasses import replace
+
+    from telecath.experiments.closed_loop import ClosedLoopSettings, tracker_config, write_comparison
+
+    settings = ClosedLoopSettings(tracker=tracker_config(args.tracker_rate, args.tracker_latency / 1e3,
+                                                         args.tracker_noise, args.tracker_dropout, args.seed))
+    paced = [replace(s, speed_fraction=settings.speed_fraction) for s in scenarios]
+    base = lockstep_jobs(args, cells, paced, limits, shaft_play)
+    jobs = [replace(j, control=c, closed_loop=settings) for c in ("open", "closed") for j in base]
+    both = _run_lockstep(jobs, cells * 2, paced, args.jobs or os.cpu_count() or 1)
+    open_results, closed_results = both[:len(cells)], both[len(cells):]
+    comparison = write_comparison(out, open_results, closed_results, settings, plots=not args.no_plots)
+    return closed_results, {"rows": comparison["rows"], "figures": comparison["figures"]}
 
 
 def _run_lockstep(jobs: list[LockstepJob], cells: list[dict[str, str]], scenarios, workers: int) -> list[dict]:

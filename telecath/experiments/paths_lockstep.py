@@ -34,12 +34,14 @@ from follower_site.sim_device import LagFollowerDevice
 from master_site.core import MasterCore, MasterCoreConfig
 from master_site.sim_device import ScriptedMasterDevice
 from sim.mocap import MocapConfig, MotionCapture
+from sim.tracker import SimulatedTracker
 from sim.scenario import Scenario, ScenarioMotion
 from sim.scripted import ScriptedMotion
 from telecath.core.errors import UserError
 from telecath.core.joints import JointLimits
 from follower_site.report import follower_status, follower_summary
 from telecath.core.status import FollowerSummary
+from telecath.experiments.closed_loop import ClosedLoopSettings, tip_controller, tip_space
 from telecath.experiments.lockstep import LOCKSTEP_SESSION_ID, Channel, LockstepSites, gate_config, nominal_rtt
 from telecath.experiments.paths import RunData, analyze_run, check_start
 from transport.impairment import ImpairmentProfile
@@ -66,6 +68,8 @@ class LockstepJob:
     follower_device: str = "mechanism"
     shaft_play_t_mm: float = catheter_sim.DEFAULT_SHAFT_PLAY_T_MM
     shaft_play_r_deg: float = catheter_sim.DEFAULT_SHAFT_PLAY_R_DEG
+    control: str = "open"  # open | closed (docs/closed_loop.md)
+    closed_loop: ClosedLoopSettings = ClosedLoopSettings()  # the tracker and controller model (control closed)
 
     @property
     def duration_s(self) -> float:
@@ -93,9 +97,13 @@ def build_sites(job: LockstepJob, motion: ScenarioMotion, flags: argparse.Namesp
                                                         motion, motion.duration_s))
     follower_device = mechanism_device.device_from_args(flags, job.limits, LagFollowerDevice(limits=job.limits))
     m2f, f2m = job.profile.spec_for(M2F, "command"), job.profile.spec_for(F2M, "feedback")
+    closed = job.control == "closed"
+    controller = tip_controller(job.closed_loop, job.limits, job.shaft_play_t_mm, job.shaft_play_r_deg,
+                                float(flags.marker_g)) if closed else None
     follower = FollowerCore(FollowerCoreConfig(safety=gate_config(m2f, job.watchdog_s, limits=job.limits)),
-                            mechanism=isinstance(follower_device, MechanismReporting))
-    master = MasterCore(LOCKSTEP_SESSION_ID, MasterCoreConfig(rate_hz=job.rate_hz))
+                            mechanism=isinstance(follower_device, MechanismReporting), tip_control=controller)
+    master = MasterCore(LOCKSTEP_SESSION_ID, MasterCoreConfig(rate_hz=job.rate_hz, control=job.control,
+                                                              tip_space=tip_space() if closed else None))
     return LockstepSites(master, master_device, follower, follower_device,
                          Channel(m2f, job.profile.seed_for(M2F, "command")),
                          Channel(f2m, job.profile.seed_for(F2M, "feedback")), nominal_rtt(m2f, f2m, job.rate_hz))
@@ -104,8 +112,8 @@ def build_sites(job: LockstepJob, motion: ScenarioMotion, flags: argparse.Namesp
 class _Observer:
     """What the real-time experiment observes: the engaged commands sent and the capture of the tip."""
 
-    def __init__(self, sites: LockstepSites, catheter, mocap: MotionCapture):
-        self.sites, self.catheter, self.mocap = sites, catheter, mocap
+    def __init__(self, sites: LockstepSites, catheter, mocap: MotionCapture, tracker: SimulatedTracker | None = None):
+        self.sites, self.catheter, self.mocap, self.tracker = sites, catheter, mocap, tracker
         self.commands: list[tuple[int, float, float, float, float]] = []
         self.first_measured: tuple[float, float, float] | None = None
 
@@ -121,6 +129,8 @@ class _Observer:
             if self.first_measured is None:
                 self.first_measured = measured.as_tuple()
             self.mocap.on_tip(now, self.catheter.position_cm, self.sites.follower.applied_seq)
+            if self.tracker is not None:
+                self.tracker.observe(now, self.catheter.position_cm)
 
 
 def run_lockstep(job: LockstepJob, on_progress: Callable[[float], None] | None = None) -> RunData:
@@ -131,8 +141,11 @@ def run_lockstep(job: LockstepJob, on_progress: Callable[[float], None] | None =
     mocap_config = _mocap_config(job)
     flags = _follower_args(job, mocap_config.marker_g)
     sites = build_sites(job, motion, flags)
-    observer = _Observer(sites, catheter_sim.from_args(flags), MotionCapture(mocap_config))
+    tracker = SimulatedTracker(job.closed_loop.tracker, LOCKSTEP_SESSION_ID) if job.control == "closed" else None
+    observer = _Observer(sites, catheter_sim.from_args(flags), MotionCapture(mocap_config), tracker)
     sites.after_master, sites.after_follower = observer.after_master, observer.after_follower
+    if tracker is not None:
+        sites.tracker = tracker.poll
     sites.run(motion.duration_s + MASTER_TAIL_S, job.rate_hz, on_progress=on_progress)
     if observer.first_measured is None or not observer.commands:
         raise UserError(f"{scenario.name}: the master never engaged in the lockstep run")
