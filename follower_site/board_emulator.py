@@ -41,6 +41,10 @@ class FollowerBoard:
         self.applied_seq = 0
         self.power_cycles = 0
 
+    def counters(self) -> dict:
+        """For the emulator's stopped event: simulated board ticks skipped after a long stall of the process."""
+        return {"lost_ticks": int(self.mcu.lost_ticks)}
+
     # ------------------------------------------------------------------ BoardModel
     def host_connected(self, now: float) -> None:
         pass

@@ -23,6 +23,7 @@ from telecath.core.joints import JointLimits, Joints
 from telecath.core.status import SerialLinkStatus
 from transport.serial.messages import (FOLLOWER_FAULT_BITS, GRIP_STATES, HOMING_PHASES, BoardKind, ConfigGet,
                                        DriveConfig, FollowerSetpoint, FollowerState, Hold, HomeStart)
+from transport.serial.board_clock import BoardClock
 from transport.serial.port import BoardRefused, BoardTimeout, PortSpec, SerialLink
 
 FLAG = "--follower-device"
@@ -31,20 +32,6 @@ HOMING_TIMEOUT_S = 120.0
 _GRIPS = tuple(GripState(name) for name in GRIP_STATES)
 _PHASES = tuple(HomingPhase(name) for name in HOMING_PHASES)
 _ZERO5 = (0.0,) * 5
-
-
-class BoardClock:
-    """The board's 32-bit µs clock unwrapped to seconds (it wraps every 71.6 min)."""
-
-    def __init__(self) -> None:
-        self._last: int | None = None
-        self._wraps = 0
-
-    def seconds(self, board_us: int) -> float:
-        if self._last is not None and board_us < self._last and self._last - board_us > 1 << 31:
-            self._wraps += 1
-        self._last = board_us
-        return (self._wraps * (1 << 32) + board_us) * 1e-6
 
 
 def reading_from_state(state: FollowerState, t: float, count_size: tuple[float, ...]) -> McuReading:

@@ -2,8 +2,9 @@
 over a serial line (docs/serial.md); implements :class:`~master_site.device.MasterDevice`.
 
 Positions are the board's encoder counts × each axis's count size (read back at connect);
-velocities their finite difference over the board's clock through a first-order low-pass, as the
-simulated haptic master does. Forces go out as motor duty, a fraction of each motor's torque limit.
+velocities the least-squares slope of the counts over the last 30 ms of the board's clock
+(:class:`EncoderVelocity`): a per-tick difference is one count per ms or nothing, which no low-pass
+makes a speed. Forces go out as motor duty, a fraction of each motor's torque limit.
 
 Safety: while the link is down or stale the pedal reads released, so the master core leaves
 ENGAGED (CLUTCH: no commands, the follower's watchdog holds it). After a reconnection the pedal
@@ -13,6 +14,8 @@ counts as pressed only once it has been seen released: a fresh press, a new enga
 from __future__ import annotations
 
 import math
+from collections import deque
+
 
 from master_site.haptic_device import MASTER_AXES
 from telecath.core.coupling import FORCE_SI, POSITION_SI
@@ -20,6 +23,7 @@ from telecath.core.errors import UserError
 from telecath.core.joints import Forces, Joints
 from telecath.core.status import SerialLinkStatus
 from transport.serial.messages import DUTY_FULL_SCALE, AxisConfig, BoardKind, ConfigGet, MasterState, MasterTorque
+from transport.serial.board_clock import BoardClock
 from transport.serial.port import BoardRefused, BoardTimeout, PortSpec, SerialLink
 
 FLAG = "--master-device"
@@ -30,19 +34,59 @@ EXPECTED_COUNT_SIZE = tuple(a.count / s for a, s in zip(MASTER_AXES, POSITION_SI
 MOTOR_TORQUE_LIMIT = tuple(a.force_limit / s for a, s in zip(MASTER_AXES, FORCE_SI))  # N, mN·m, mN·m
 
 
-class SerialMasterDevice:
-    """The handle on its board; ``velocity_cutoff_hz`` filters the encoders' finite difference."""
+class EncoderVelocity:
+    """Velocity from quantized encoder positions: per axis, the least-squares slope of the positions
+    over the last ``window_s`` of board time (from the newest state the host saw at or before its
+    start, so the fit spans the window even when the host saw few states). A per-tick difference is one count per ms or nothing
+    (86 deg/s for one count of R), which a low-pass only smears; over a 30 ms line fit the count noise
+    is under 1 deg/s on R and 1 mm/s on T, at the price of a 15 ms lag (the slope is the window's
+    middle's).
 
-    def __init__(self, link: SerialLink, velocity_cutoff_hz: float = 40.0,
-                 expected_count_size: tuple[float, ...] = EXPECTED_COUNT_SIZE):
+    ``update(t, q)``: board time (s) and positions (3 axes, units); returns the velocities (units/s)."""
+
+    def __init__(self, window_s: float = 0.030):
+        self.window_s = window_s
+        self._samples: deque[tuple[float, list[float]]] = deque()
+        self._last = [0.0, 0.0, 0.0]
+
+    def reset(self) -> None:
+        self._samples.clear()
+        self._last = [0.0, 0.0, 0.0]
+
+    def update(self, t: float, q: list[float]) -> list[float]:
+        samples = self._samples
+        if samples and t <= samples[-1][0]:
+            return self._last  # no newer board time: the same estimate
+        samples.append((t, q))
+        while len(samples) > 2 and samples[1][0] <= t - self.window_s:
+            samples.popleft()  # keep one sample at or before the window's start: a host that saw no state
+            # for a while still fits over the whole window, not over the last two states a ms apart
+        n = len(samples)
+        if n < 2:
+            return self._last
+        t_mean = sum(s[0] for s in samples) / n
+        dts = [s[0] - t_mean for s in samples]
+        spread = sum(d * d for d in dts)
+        velocity = []
+        for axis in range(len(q)):
+            q_mean = sum(s[1][axis] for s in samples) / n
+            velocity.append(sum(d * (s[1][axis] - q_mean) for d, s in zip(dts, samples)) / spread)
+        self._last = velocity
+        return velocity
+
+
+class SerialMasterDevice:
+    """The handle on its board; velocities from its encoder counts by :class:`EncoderVelocity`."""
+
+    def __init__(self, link: SerialLink, expected_count_size: tuple[float, ...] = EXPECTED_COUNT_SIZE):
         self.link = link
         self.expected_count_size = expected_count_size
-        self._cutoff = velocity_cutoff_hz
         self.axes: list[AxisConfig] = []
         self._connection = link.connection
         self._armed = True  # the pedal counts; False after a reconnection until it is seen released
         self._state: MasterState | None = None
-        self._t_board: float | None = None
+        self._clock = BoardClock()
+        self._velocity = EncoderVelocity()
         self._q = [0.0, 0.0, 0.0]
         self._v = [0.0, 0.0, 0.0]
         self._pedal = False
@@ -90,23 +134,16 @@ class SerialMasterDevice:
         if link.connection != self._connection:  # a reconnected board: a fresh pedal press is needed
             self._connection = link.connection
             self._armed = False
-            self._t_board = None
+            self._clock = BoardClock()
+            self._velocity.reset()
         latest = link.latest()
         if latest is None or latest[0] is self._state:
             return
         state = latest[0]
         self._state = state
         q = [c * a.count_size for c, a in zip(state.counts, self.axes)]
-        t = state.board_time_us * 1e-6
-        if self._t_board is not None:
-            dt = (state.board_time_us - round(self._t_board * 1e6)) % (1 << 32) * 1e-6
-            if dt > 0:
-                alpha = 1.0 - math.exp(-2 * math.pi * self._cutoff * dt)
-                for i in range(3):
-                    self._v[i] += alpha * ((q[i] - self._q[i]) / dt - self._v[i])
-        else:
-            self._v = [0.0, 0.0, 0.0]
-        self._t_board, self._q = t, q
+        self._v = self._velocity.update(self._clock.seconds(state.board_time_us), q)
+        self._q = q
         self._pedal = bool(state.buttons & 1)
         if not self._pedal:
             self._armed = True
@@ -134,4 +171,4 @@ def device_from_spec(text: str) -> SerialMasterDevice:
         raise
 
 
-__all__ = ["SerialMasterDevice", "device_from_spec", "is_serial", "EXPECTED_COUNT_SIZE", "MOTOR_TORQUE_LIMIT"]
+__all__ = ["EncoderVelocity", "SerialMasterDevice", "device_from_spec", "is_serial", "EXPECTED_COUNT_SIZE", "MOTOR_TORQUE_LIMIT"]

@@ -107,6 +107,8 @@ def _event(name: str, **fields) -> None:
     print(json.dumps({"event": name, **fields}), flush=True)
     if name == "ready":
         print(f"telecath board-emulator: {fields['board']} board on {fields['port']}; Ctrl-C to stop", file=sys.stderr)
+    if name == "stopped":  # also in the log a supervisor keeps (telecath demo --keep-logs: <board>-board.stderr)
+        print(f"telecath board-emulator: stopped {json.dumps(fields)}", file=sys.stderr)
 
 
 def _baud(text: str) -> int:
@@ -138,5 +140,6 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--port {args.port}: {exc}") from None
     _event("stopped", frames_rx=runtime.frames_rx, frames_tx=runtime.frames_tx, errors_sent=runtime.errors_sent,
            flipped_bits=runtime.rx_faults.flipped_bits + runtime.tx_faults.flipped_bits,
-           dropped_bytes=runtime.rx_faults.dropped_bytes + runtime.tx_faults.dropped_bytes)
+           dropped_bytes=runtime.rx_faults.dropped_bytes + runtime.tx_faults.dropped_bytes,
+           **runtime.timing(), **getattr(model, "counters", dict)())
     return 0

@@ -94,3 +94,39 @@ def test_unplug_releases_the_pedal_and_a_new_engage_needs_a_fresh_press(tmp_path
             assert board.power_cycles == 1
         finally:
             device.close()
+
+
+class RampingHandle(HandHeldHandle):
+    """A handle turned at constant speed by the board's clock (what the board's encoders then count)."""
+
+    SPEED = Joints(15.0, 37.0, 30.0)  # mm/s, deg/s, deg/s: R close to the follower's 40 deg/s limit
+
+    def update(self, now):
+        self.q = Joints(*(v * now for v in self.SPEED.as_tuple()))
+
+
+def test_the_handle_velocity_from_encoder_counts_stays_near_the_true_speed_and_under_the_limit(tmp_path):
+    """Each count change over one 1 ms board tick is 86 deg/s on R: differentiated per tick and low-passed
+    at 40 Hz, the estimate peaked at 47 deg/s for a 37.7 deg/s sweep, and the follower dropped 10 % of the
+    demo's commands as over_speed (their velocity field over its 40 deg/s limit)."""
+    from telecath.core.joints import JointLimits
+
+    limit = JointLimits().max_speed
+    with emulated(MasterBoard(RampingHandle), tmp_path) as (_, path, _):
+        device = device_from_spec(f"serial:{path}")
+        try:
+            estimates = []
+            t_end = time.monotonic() + 3.0
+            while time.monotonic() < t_end:
+                device.update(time.monotonic())
+                estimates.append(device.measured_jv())
+                time.sleep(0.001)  # a 1 kHz loop's pace, not a synchronization
+        finally:
+            device.close()
+    settled = estimates[len(estimates) // 3:]  # after the first second
+    assert len(settled) > 200
+    for axis in ("T_mm", "R_deg", "B_deg"):
+        values = [getattr(v, axis) for v in settled]
+        true, worst = getattr(RampingHandle.SPEED, axis), max(abs(x - getattr(RampingHandle.SPEED, axis)) for x in values)
+        assert worst < 0.15 * true, (axis, true, min(values), max(values))  # the old estimate: -57 % to +66 %
+        assert max(abs(x) for x in values) < getattr(limit, axis), axis

@@ -36,6 +36,8 @@ from transport.serial.framing import FrameDecoder
 from transport.serial.messages import BoardKind, Error, ErrorCode, Message, MessageError, decode_message, encode_message
 
 DEFAULT_UNPLUG_AT_S = 5.0
+LATE_TICK_S = (0.005, 0.020, 0.100)  # tick gaps counted over each of these (the emulator's own stalls)
+STALLS_KEPT = 20
 _FRAME_ERROR_CODES = {"crc": ErrorCode.BAD_CRC, "cobs": ErrorCode.BAD_FRAME, "short": ErrorCode.BAD_FRAME,
                       "oversize": ErrorCode.BAD_FRAME, "version": ErrorCode.BAD_VERSION}
 _MESSAGE_ERROR_CODES = {"unknown_type": ErrorCode.UNKNOWN_TYPE, "bad_length": ErrorCode.BAD_LENGTH}
@@ -284,6 +286,10 @@ class BoardRuntime:
         self._stall_done = self._unplug_done = False
         self._unplug_request: float | None = None
         self._stall_request: float | None = None
+        self.late_ticks = dict.fromkeys(LATE_TICK_S, 0)  # gap threshold (s) -> ticks that came later than it
+        self.max_tick_gap_s = 0.0
+        self.stalls: list[tuple[float, float]] = []  # (board time, gap s) of the longest tick gaps over 20 ms
+        self._last_tick: float | None = None
 
     def board_time(self) -> float:
         return self.clock() - self._t0
@@ -308,6 +314,7 @@ class BoardRuntime:
                 self._receive()
                 now = self.clock()
                 if now >= next_tick:
+                    self._count_gap(now)
                     self._send(self.model.tick(now - self._t0))
                     next_tick += period
                     if now - next_tick > 20 * period:  # far behind (a stall): no burst of catch-up ticks
@@ -317,6 +324,27 @@ class BoardRuntime:
                     select.select([self.line.master], [], [], wait)
         finally:
             self.line.close()
+
+    def _count_gap(self, now: float) -> None:
+        """The emulator process's own lateness: a real board's tick never waits for a scheduler."""
+        last, self._last_tick = self._last_tick, now
+        if last is None:
+            return
+        gap = now - last
+        self.max_tick_gap_s = max(self.max_tick_gap_s, gap)
+        for threshold in LATE_TICK_S:
+            if gap > threshold:
+                self.late_ticks[threshold] += 1
+        if gap > LATE_TICK_S[1]:
+            self.stalls.append((round(now - self._t0, 3), round(gap, 4)))
+            if len(self.stalls) > STALLS_KEPT:
+                self.stalls.remove(min(self.stalls, key=lambda s: s[1]))
+
+    def timing(self) -> dict:
+        """The tick gaps: the longest, how many exceeded 5/20/100 ms, and the longest ones with their board time."""
+        return {"max_tick_gap_ms": round(self.max_tick_gap_s * 1e3, 2),
+                "ticks_later_than_ms": {f"{t * 1e3:g}": n for t, n in self.late_ticks.items()},
+                "longest_gaps": [{"board_t_s": t, "gap_ms": round(g * 1e3, 1)} for t, g in sorted(self.stalls)]}
 
     # ------------------------------------------------------------------ bytes in and out
     def _receive(self) -> None:
@@ -373,6 +401,7 @@ class BoardRuntime:
         self.on_event("stalled", length_s=length_s)
         stop.wait(length_s)  # the board is frozen: neither reads nor sends
         self.on_event("resumed")
+        self._last_tick = None  # an ordered stall is not the emulator's own lateness
 
     def _do_unplug(self, length_s: float, stop: threading.Event) -> None:
         self.line.unplug()
@@ -382,6 +411,7 @@ class BoardRuntime:
         self.decoder = FrameDecoder()
         self.on_event("unplugged", length_s=length_s)
         stop.wait(length_s)
+        self._last_tick = None  # the outage is no tick gap
         self._t0 = self.clock()  # power-on again: the board clock restarts
         path = self.line.replug()
         self.on_event("replugged", path=path, port=self.line.link or path)
