@@ -12,9 +12,12 @@ real UART adds) and the bandwidth budget (docs/serial.md).
 
     python benchmarks/serial_latency.py [--seconds 10] [--budget] [--demo N]
 
-``--demo N``: N pairs of ``telecath demo --headless --json`` runs, in-process simulation and
-``--boards emulated`` alternated so the machine's load drifts over both alike; prints each run's
-tracking error RMS per DOF and the ratio emulated / in-process (the target: within 10 %).
+``--demo N``: N pairs of ``telecath demo --headless --json`` runs (the same scripted operator and
+``--seconds``), in-process simulation and ``--boards emulated`` alternated so the machine's load
+drifts over both alike; prints each run's tracking error RMS per DOF, its dropped commands, feeder
+faults and HOLDs, and for the emulated runs the board emulators' own tick gaps (a real board is
+never descheduled; an emulator process on a loaded machine is), then the ratio emulated /
+in-process of the mean tracking error (the target: within 10 %) and the load average.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -83,12 +87,34 @@ def measure(link: SerialLink, seconds: float) -> tuple[np.ndarray, int]:
     return (t_arr[idx[ok]] - t_sent[ok]) * 1e3, int((~ok).sum())
 
 
+def _board_timing(log_dir: Path) -> dict:
+    """Each board emulator's tick gaps from its ``stopped`` line (telecath board-emulator)."""
+    timing = {}
+    for board in ("follower", "master"):
+        path = log_dir / f"{board}-board.stderr"
+        lines = [line for line in path.read_text().splitlines() if "stopped {" in line] if path.exists() else []
+        if lines:
+            stopped = json.loads(lines[-1].split("stopped ", 1)[1])
+            timing[board] = {"max_tick_gap_ms": stopped["max_tick_gap_ms"],
+                             "ticks_later_than_ms": stopped["ticks_later_than_ms"]}
+    return timing
+
+
 def _demo(boards: str, seconds: float) -> dict:
+    log_dir = Path(tempfile.mkdtemp(prefix=f"telecath-demo-{boards}-"))
     out = subprocess.run([sys.executable, "-m", "telecath.cli", "demo", "--headless", "--json", "--duration",
-                          f"{seconds:g}", "--boards", boards], capture_output=True, text=True, cwd=REPO, timeout=300)
+                          f"{seconds:g}", "--boards", boards, "--keep-logs", str(log_dir)],
+                         capture_output=True, text=True, cwd=REPO, timeout=300)
     summary = json.loads(out.stdout.strip().splitlines()[-1])
-    return {"tracking_error_rms": summary["tracking_error_rms"], "dropped": summary["dropped"],
-            "holds": len(summary["hold_events"])}
+    feeder = summary.get("feeder") or {}
+    result = {"tracking_error_rms": summary["tracking_error_rms"], "dropped": summary["dropped"],
+              "feeder_faults": sorted({f["fault"] for f in feeder.get("faults", [])}),
+              "feeder_fault_count": feeder.get("fault_count", 0),
+              "holds": [h["reason"] for h in summary["hold_events"]], "load_avg_1min": round(os.getloadavg()[0], 2)}
+    if boards == "emulated":
+        result["board_timing"] = _board_timing(log_dir)
+    shutil.rmtree(log_dir, ignore_errors=True)
+    return result
 
 
 def compare_demo(pairs: int, seconds: float) -> int:
@@ -97,11 +123,14 @@ def compare_demo(pairs: int, seconds: float) -> int:
         for boards in ("sim", "emulated"):
             runs[boards].append(_demo(boards, seconds))
             print(boards, json.dumps(runs[boards][-1]), flush=True)
-    mean = {b: {k: float(np.mean([r["tracking_error_rms"][k] for r in rs])) for k in ("T_mm", "R_deg", "B_deg")}
+    mean = {b: {k: round(float(np.mean([r["tracking_error_rms"][k] for r in rs])), 4) for k in ("T_mm", "R_deg", "B_deg")}
             for b, rs in runs.items()}
-    print(json.dumps({"mean_tracking_error_rms": mean,
-                      "ratio_emulated_over_sim": {k: round(mean["emulated"][k] / mean["sim"][k], 3) for k in mean["sim"]}},
-                     indent=2))
+    loads = [r["load_avg_1min"] for rs in runs.values() for r in rs]
+    print(json.dumps({"seconds": seconds, "pairs": pairs, "mean_tracking_error_rms": mean,
+                      "ratio_emulated_over_sim": {k: round(mean["emulated"][k] / mean["sim"][k], 3) for k in mean["sim"]},
+                      "dropped_total": {b: sum(sum(r["dropped"].values()) for r in rs) for b, rs in runs.items()},
+                      "feeder_faults_total": {b: sum(r["feeder_fault_count"] for r in rs) for b, rs in runs.items()},
+                      "load_avg_1min": [min(loads), max(loads)], "cpus": os.cpu_count()}, indent=2))
     return 0
 
 

@@ -23,6 +23,8 @@ from telecath.core.joints import Joints
 from tests.conftest import REPO
 from tests.serial._support import wait_until
 from tests.serial.test_master_driver import HandHeldHandle
+from transport.serial.messages import BoardKind, MasterState, MasterTorque, encode_message
+from transport.serial.port import PortSpec, SerialLink
 from transport.serial.pty_board import BoardRuntime, DeviceLine, PtyLine, line_for
 
 
@@ -150,8 +152,6 @@ def test_a_device_in_use_by_another_emulator_is_busy(cable):
 
 
 def test_a_board_clock_that_restarts_is_a_reconnection_and_one_that_wraps_is_not():
-    from transport.serial.messages import BoardKind, MasterState, encode_message
-    from transport.serial.port import PortSpec, SerialLink
 
     link = SerialLink(PortSpec("/nonexistent/telecath-clock"), BoardKind.MASTER, "--master-device", MasterState)
     try:
@@ -174,3 +174,67 @@ def test_a_board_clock_that_restarts_is_a_reconnection_and_one_that_wraps_is_not
         assert not link.connected and link.counts["disconnects"] == 2
     finally:
         link.close()
+
+
+class RecordingBoard:
+    """A board model that records the board time it handled each message at."""
+
+    kind = BoardKind.MASTER
+    rate_hz = 1000.0
+
+    def __init__(self):
+        self.handled: list[tuple[int, float]] = []
+
+    def handle(self, message, seq, now):
+        self.handled.append((seq, now))
+        return []
+
+    def tick(self, now):
+        return MasterState(board_time_us=int(now * 1e6), applied_seq=0, counts=(0, 0, 0), buttons=0)
+
+    def host_connected(self, now):
+        pass
+
+    def reset(self):
+        pass
+
+
+class QueueLine(PtyLine):
+    """A line whose host side is a byte queue the test fills (no pty)."""
+
+    def __init__(self):
+        super().__init__(None)
+        self.pending = b""
+
+    def read(self) -> bytes:
+        chunk, self.pending = self.pending[:4096], self.pending[4096:]
+        return chunk
+
+    def write(self, data: bytes) -> None:
+        pass
+
+
+def test_a_backlog_after_the_emulators_own_stall_is_handled_across_the_gap_not_all_at_its_end():
+    """A real board applies each setpoint as it arrives. When the emulator's process was not scheduled
+    for 100 ms, the 100 setpoints the host wrote meanwhile are read at once; handled all at the end,
+    the board ran the gap on stale targets and then jumped (the feeder's drives, stepped apart by
+    the jump, reported desync:translation right after each stall of the emulator: 0.63 mm of shaft
+    strain after a 100 ms stall of a 20 mm/s ramp, 0.35 mm with the backlog spread)."""
+    clock = [10.0]
+    model, line = RecordingBoard(), QueueLine()
+    runtime = BoardRuntime(model, line, clock=lambda: clock[0])
+    frame = lambda seq: encode_message(MasterTorque(duty=(0, 0, 0)), seq)  # noqa: E731
+    line.pending = frame(1)
+    runtime._receive()  # a normal turn: handled now
+    clock[0] += 0.100  # the emulator's process was descheduled for 100 ms
+    line.pending = b"".join(frame(seq) for seq in range(2, 102))
+    runtime._receive()
+    times = [t for _, t in model.handled]
+    assert [s for s, _ in model.handled] == list(range(1, 102))
+    backlog = times[1:]
+    assert backlog[-1] == pytest.approx(0.100) and backlog[0] == pytest.approx(0.001)
+    assert all(b > a for a, b in zip(backlog, backlog[1:]))
+    clock[0] += 0.001
+    line.pending = frame(102) + frame(103)  # two frames in one ms: no backlog, both now
+    runtime._receive()
+    assert [t for _, t in model.handled[-2:]] == [pytest.approx(0.101)] * 2

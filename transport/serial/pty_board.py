@@ -38,6 +38,8 @@ from transport.serial.messages import BoardKind, Error, ErrorCode, Message, Mess
 DEFAULT_UNPLUG_AT_S = 5.0
 LATE_TICK_S = (0.005, 0.020, 0.100)  # tick gaps counted over each of these (the emulator's own stalls)
 STALLS_KEPT = 20
+RX_READS_PER_TURN = 16  # 4 KiB each: a backlog of 64 KiB (1.3 s of setpoints) read in one turn
+BACKLOG_GAP_TICKS = 3  # frames read after a longer gap than this were a backlog (this process stalled)
 _FRAME_ERROR_CODES = {"crc": ErrorCode.BAD_CRC, "cobs": ErrorCode.BAD_FRAME, "short": ErrorCode.BAD_FRAME,
                       "oversize": ErrorCode.BAD_FRAME, "version": ErrorCode.BAD_VERSION}
 _MESSAGE_ERROR_CODES = {"unknown_type": ErrorCode.UNKNOWN_TYPE, "bad_length": ErrorCode.BAD_LENGTH}
@@ -290,6 +292,7 @@ class BoardRuntime:
         self.max_tick_gap_s = 0.0
         self.stalls: list[tuple[float, float]] = []  # (board time, gap s) of the longest tick gaps over 20 ms
         self._last_tick: float | None = None
+        self._rx_until: float | None = None  # board time up to which the host's frames were handled
 
     def board_time(self) -> float:
         return self.clock() - self._t0
@@ -347,18 +350,40 @@ class BoardRuntime:
                 "longest_gaps": [{"board_t_s": t, "gap_ms": round(g * 1e3, 1)} for t, g in sorted(self.stalls)]}
 
     # ------------------------------------------------------------------ bytes in and out
+    def _read_all(self) -> bytes:
+        """What the host wrote since the last turn (a backlog after a stall of this process, too)."""
+        chunks = []
+        for _ in range(RX_READS_PER_TURN):
+            chunk = self.line.read()
+            if not chunk:
+                break
+            chunks.append(chunk)
+        return b"".join(chunks)
+
+    def _arrival_times(self, n: int, now: float) -> list[float]:
+        """Board times to handle ``n`` frames read at ``now`` at. A real board handles each frame as it
+        arrives; a backlog means this process was not scheduled since the last turn, so its frames are
+        spread evenly over that gap, each after its share of the simulated time (else the board would
+        run the whole gap on stale targets and then jump to the newest: the feeder's drives, stepped
+        apart, report a desync that a real board never has)."""
+        since, self._rx_until = self._rx_until, now
+        if since is None or n < 2 or now - since <= BACKLOG_GAP_TICKS / self.model.rate_hz:
+            return [now] * n
+        return [since + (now - since) * (i + 1) / n for i in range(n)]
+
     def _receive(self) -> None:
-        data = self.rx_faults.apply(self.line.read())
+        data = self.rx_faults.apply(self._read_all())
+        now = self.board_time()
         if not data:
+            self._rx_until = now
             return
         before = dict(self.decoder.errors)
         frames = self.decoder.feed(data)
         for reason, n in self.decoder.errors.items():
             for _ in range(n - before[reason]):
                 self._send(Error(request_seq=0, code=_FRAME_ERROR_CODES[reason]))
-        for frame in frames:
+        for frame, now in zip(frames, self._arrival_times(len(frames), now)):
             self.frames_rx += 1
-            now = self.board_time()
             if self._host_since is None:
                 self._host_since = now
                 self._host_first = self._host_first if self._host_first is not None else self.clock()
@@ -401,7 +426,7 @@ class BoardRuntime:
         self.on_event("stalled", length_s=length_s)
         stop.wait(length_s)  # the board is frozen: neither reads nor sends
         self.on_event("resumed")
-        self._last_tick = None  # an ordered stall is not the emulator's own lateness
+        self._last_tick = self._rx_until = None  # an ordered stall is not the emulator's own lateness
 
     def _do_unplug(self, length_s: float, stop: threading.Event) -> None:
         self.line.unplug()
@@ -411,7 +436,7 @@ class BoardRuntime:
         self.decoder = FrameDecoder()
         self.on_event("unplugged", length_s=length_s)
         stop.wait(length_s)
-        self._last_tick = None  # the outage is no tick gap
+        self._last_tick = self._rx_until = None  # the outage is no tick gap, nor a backlog
         self._t0 = self.clock()  # power-on again: the board clock restarts
         path = self.line.replug()
         self.on_event("replugged", path=path, port=self.line.link or path)
