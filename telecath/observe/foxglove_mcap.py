@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import msgspec
 
-from telecath.core.messages import STREAM_TYPES, decoder_for
+from telecath.core.messages import message_type, site_decoder_for
 from telecath.core.status import decode_status
 from telecath.observe.foxglove_scene import ChannelSpec, FoxgloveMessage, FoxgloveScene
 
@@ -42,10 +42,10 @@ class FoxgloveChannels:
     def add_sample(self, key: str, payload: bytes, log_ns: int) -> None:
         """A sample received on ``key`` (``telecath/<session>/<site>/<stream>``) at ``log_ns``."""
         parts = key.split("/")
-        if len(parts) != 4 or parts[1] != self._session or parts[3] not in STREAM_TYPES:
+        if len(parts) != 4 or parts[1] != self._session or message_type(parts[2], parts[3]) is None:
             return
         try:
-            message = decoder_for(parts[3]).decode(payload)
+            message = site_decoder_for(parts[2], parts[3]).decode(payload)  # tracker/tip is not follower/tip
         except (msgspec.DecodeError, msgspec.ValidationError):
             self.undecodable += 1
             return

@@ -56,7 +56,7 @@ from mcap.writer import CompressionType, Writer
 from telecath import __version__
 from telecath.core import keys
 from telecath.core.errors import UserError
-from telecath.core.messages import PROTOCOL_VERSION, STREAM_TYPES, decoder_for
+from telecath.core.messages import PROTOCOL_VERSION, message_type, site_decoder_for
 from telecath.observe.foxglove_mcap import KIND_FOXGLOVE, FoxgloveChannels
 from transport.link import STREAM_QOS
 
@@ -114,10 +114,10 @@ def gap_topic(session: str) -> str:
     return f"{keys.ROOT}/{session}/{RECORDER_SITE}/gap"
 
 
-def _schema_of(kind: str, stream: str) -> tuple[str, bytes] | None:
-    """(schema name, JSON-schema bytes) of a channel of this kind and stream, else None."""
+def _schema_of(kind: str, site: str, stream: str) -> tuple[str, bytes] | None:
+    """(schema name, JSON-schema bytes) of a channel of this kind on ``<site>/<stream>``, else None."""
     if kind == KIND_SAMPLE:
-        return stream_schema(stream)
+        return stream_schema(stream, site)
     if kind == KIND_LIVELINESS:
         return "telecath.Liveliness", json.dumps(_LIVELINESS_SCHEMA).encode()
     if kind == KIND_GAP:
@@ -148,9 +148,10 @@ class TopicInfo:
         return cls("", "", key)
 
 
-def stream_schema(stream: str) -> tuple[str, bytes] | None:
-    """(schema name, JSON-schema bytes) of a known stream's message type, else None."""
-    struct_type = STREAM_TYPES.get(stream)
+def stream_schema(stream: str, site: str = "") -> tuple[str, bytes] | None:
+    """(schema name, JSON-schema bytes) of a known stream's message type, else None; ``site`` tells
+    streams of the same name apart (``tracker/tip`` is a ``TrackerSample``, ``follower/tip`` a ``TipState``)."""
+    struct_type = message_type(site, stream)
     if struct_type is None:
         return None
     return f"telecath.{struct_type.__name__}", msgspec.json.encode(msgspec.json.schema(struct_type))
@@ -496,7 +497,7 @@ class SessionRecorder:
     def _register_channel(self, kind: str, key: str, zenoh_encoding: str) -> int:
         info = TopicInfo.of(key)
         schema_id = 0
-        schema = _schema_of(kind, info.stream)
+        schema = _schema_of(kind, info.site, info.stream)
         if kind == KIND_SAMPLE:
             message_encoding = "msgpack" if schema is not None else (zenoh_encoding or "zenoh/bytes")
             if info.session == self.session_name and info.stream in GAP_STREAMS and len(key.split("/")) == 4:
@@ -651,8 +652,9 @@ def decode_payload(message: RecordedMessage):
     try:
         if message.message_encoding == "json":
             return json.loads(message.data)
-        if message.stream in STREAM_TYPES and message.message_encoding == "msgpack":
-            return msgspec.to_builtins(decoder_for(message.stream).decode(message.data))
+        site = TopicInfo.of(message.topic).site
+        if message_type(site, message.stream) is not None and message.message_encoding == "msgpack":
+            return msgspec.to_builtins(site_decoder_for(site, message.stream).decode(message.data))
         if message.message_encoding == "msgpack":
             return msgspec.msgpack.decode(message.data)
     except (msgspec.DecodeError, msgspec.ValidationError, ValueError):
@@ -745,11 +747,11 @@ def _rewrite(src: str | Path, dst: str | Path, flag: str, note: str) -> dict:
             channel_id = channels.get(message.topic)
             if channel_id is None:
                 schema_id = 0
-                schema = _schema_of(message.kind, message.stream)
+                info = TopicInfo.of(message.topic)
+                schema = _schema_of(message.kind, info.site, message.stream)
                 if schema is not None and message.message_encoding in ("msgpack", "json"):
                     schema_id = schemas.get(schema[0]) or writer.register_schema(schema[0], "jsonschema", schema[1])
                     schemas[schema[0]] = schema_id
-                info = TopicInfo.of(message.topic)
                 channel_id = channels[message.topic] = writer.register_channel(
                     message.topic, message.message_encoding, schema_id,
                     metadata={"kind": message.kind, "session": info.session, "site": info.site,

@@ -28,6 +28,7 @@ from telecath.core.messages import (
     MasterCommand,
     Mode,
     TipState,
+    TrackerSample,
     Transition,
     encode,
 )
@@ -93,6 +94,9 @@ def sample_messages(n: int) -> list[tuple[str, bytes]]:
                 site="follower", seq=i, t=i * 1e-3, from_mode="ENGAGED", to_mode="HOLD", reason="watchdog"))),
             (f"telecath/{SESSION}/follower/shape", encode(CatheterShape(
                 session_id="a" * 16, seq=i, t_send=i * 1e-3, points_cm=[(16.5, -3.6, 38.8), (24.5, -3.6, 38.8)]))),
+            (f"telecath/{SESSION}/tracker/tip", encode(TrackerSample(  # same stream name as follower/tip
+                session_id="a" * 16, seq=i, t_send=i * 1e-3, t_measured=i * 1e-3 - 0.02,
+                position_cm=(24.4, -3.5, 38.7 + i * 1e-3), rms_mm=0.87, source="sim:aurora"))),
         ]
     return out
 
@@ -137,7 +141,7 @@ def recorded(zenoh_pair, tmp_path) -> Recorded:
         publish_all(b, messages)
         token.undeclare()
         wait_until(lambda: rec.counts.get(alive_key, 0) >= 2, what="liveliness delete")
-        wait_until(lambda: all(rec.counts.get(k, 0) >= 50 for k, _ in messages[:len(STREAM_TYPES)]),
+        wait_until(lambda: all(rec.counts.get(k, 0) >= 50 for k in {k for k, _ in messages}),
                    what="all messages", timeout=30.0)  # a loaded 2-core box drains slowly
         arrived_by = time.time_ns()
         wait_until(lambda: rec.counts.get(f"telecath/{SESSION}/follower/status", 0) >= 1, what="a status reply")
@@ -176,6 +180,20 @@ def test_round_trip_keeps_every_payload_with_channels_schemas_and_times(recorded
         decoded = [msgspec.msgpack.decode(msg.data) for _, ch, msg in reader.iter_messages(topics=[command.topic])]
         assert [d["seq"] for d in decoded] == list(range(1, 51))
         assert {s.name for s in summary.schemas.values()} >= {f"telecath.{t.__name__}" for t in STREAM_TYPES.values()}
+
+
+def test_tracker_samples_are_labelled_and_decoded_as_their_own_type_not_the_followers_tip(recorded):
+    with open(recorded.path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    topics = {c.topic: c for c in summary.channels.values()}
+    schema_of = {key: summary.schemas[topics[f"telecath/{SESSION}/{key}"].schema_id].name
+                 for key in ("tracker/tip", "follower/tip")}
+    assert schema_of == {"tracker/tip": "telecath.TrackerSample", "follower/tip": "telecath.TipState"}
+    channels = summarize(recorded.path)["channels"]
+    tracker, tip = channels[f"telecath/{SESSION}/tracker/tip"], channels[f"telecath/{SESSION}/follower/tip"]
+    assert tracker["count"] == 50
+    assert tracker["sample"]["source"] == "sim:aurora" and tracker["sample"]["t_measured"] == pytest.approx(-0.019)
+    assert tip["sample"]["command_seq"] == 1
 
 
 def test_summary_counts_rates_spans_and_decodes_a_sample(recorded):
@@ -542,7 +560,7 @@ def test_bad_fsync_intervals_and_gap_thresholds_are_refused(zenoh_pair, tmp_path
 
 def control_messages(first: int, n: int) -> list[tuple[str, bytes]]:
     """``n`` command + feedback pairs from seq ``first`` (only these control streams count for gaps)."""
-    return [(k, p) for k, p in sample_messages(first + n - 1)[len(STREAM_TYPES) * (first - 1):]
+    return [(k, p) for k, p in sample_messages(first + n - 1)[len(sample_messages(1)) * (first - 1):]
             if k.endswith(("/master/command", "/follower/feedback"))]
 
 
