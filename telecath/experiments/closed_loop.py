@@ -15,6 +15,7 @@ tests use 0.7 and 1.3).
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 from sim.tracker import AURORA_NOISE_MM, AURORA_RATE_HZ, DEFAULT_LATENCY_S, TrackerConfig
 from telecath.core.errors import UserError
@@ -89,7 +90,7 @@ def comparison_rows(open_results: list[dict], closed_results: list[dict]) -> lis
     """One row per (cell, path scenario, plane): open and closed MEE/MAE (time-aligned, cm) and the ratio."""
     rows = []
     for o_cell, c_cell in zip(open_results, closed_results):
-        label = ", ".join(f"{k}={v}" for k, v in o_cell["cell"].items()) or "no impairment"
+        label = ", ".join(f"{k}={v}" for k, v in o_cell["cell"].items()) or impairment_label(o_cell.get("impairment"))
         for name, o in o_cell["scenarios"].items():
             c = c_cell["scenarios"].get(name)
             if c is None or "time_aligned" not in o:
@@ -104,7 +105,15 @@ def comparison_rows(open_results: list[dict], closed_results: list[dict]) -> lis
     return rows
 
 
-def comparison_markdown(rows: list[dict], settings: ClosedLoopSettings) -> str:
+def impairment_label(impairment: dict | None) -> str:
+    """The impairment of a run that is not a sweep cell (the --delay/--loss... flags), in words."""
+    m2f, f2m = (impairment or {}).get("master_to_follower", "none"), (impairment or {}).get("follower_to_master", "none")
+    if m2f == f2m:
+        return "no impairment" if m2f == "none" else f"both ways: {m2f}"
+    return f"m2f: {m2f}; f2m: {f2m}"
+
+
+def comparison_markdown(rows: list[dict], settings: ClosedLoopSettings, figures: list[str] = ()) -> str:
     t = settings.tracker
     lines = ["# Closed- vs open-loop tip tracking", "",
              f"Tracker: {t.source}, {t.rate_hz:g} Hz, {t.latency_s * 1e3:g} ms latency, {t.noise_mm:g} mm noise per "
@@ -118,6 +127,9 @@ def comparison_markdown(rows: list[dict], settings: ClosedLoopSettings) -> str:
         lines.append(f"| {r['cell']} | {r['scenario']} | {r['plane']} | {r['open_mee_cm']:.3f} | "
                      f"{r['open_mae_cm']:.3f} | {r['closed_mee_cm']:.3f} | {r['closed_mae_cm']:.3f} | {ratio} | "
                      f"{r['closed_holds']} |")
+    if figures:
+        lines += ["", "Desired, open- and closed-loop tip per plane:", ""]
+        lines += [f"![{Path(f).stem}]({Path(f).name})" for f in figures]
     return "\n".join(lines) + "\n"
 
 
@@ -144,11 +156,9 @@ def write_comparison(out, open_results: list[dict], closed_results: list[dict], 
                      plots: bool = True) -> dict:
     """``out/closed_loop.md``, ``closed_loop.csv`` and ``<path>_open_vs_closed.png`` (first cell); the rows."""
     import csv
-    from pathlib import Path
 
     out = Path(out)
     rows = comparison_rows(open_results, closed_results)
-    (out / "closed_loop.md").write_text(comparison_markdown(rows, settings), encoding="utf-8")
     with open(out / "closed_loop.csv", "w", newline="", encoding="utf-8") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else ["cell"])
         writer.writeheader()
@@ -171,4 +181,5 @@ def write_comparison(out, open_results: list[dict], closed_results: list[dict], 
                         png = out / f"{name}_open_vs_closed{'_' + suffix if suffix else ''}.png"
                         overlay_figure(plt, name, o["_plot"], c["_plot"], png)
                         figures.append(str(png))
+    (out / "closed_loop.md").write_text(comparison_markdown(rows, settings, figures), encoding="utf-8")
     return {"rows": rows, "figures": figures}

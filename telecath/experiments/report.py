@@ -124,6 +124,9 @@ def markdown(summary: dict, figures: list[str], figures_note: str | None) -> str
         play = summary["shaft_play"]
         lines[-1] += (f" Shaft transmission play {play['translation_mm']:g} mm / {play['rotation_deg']:g} deg "
                       "(docs/catheter.md).")
+    if summary.get("control") == "closed":
+        lines[-1] += (" **Closed loop**: these are the closed-loop runs (tip targets tracked at the follower from "
+                      "the simulated tracker); closed_loop.md has them beside open loop (docs/closed_loop.md).")
     lines.append("")
     if summary["paths"]:
         lines += ["## Path tracking: ours vs. the paper (tab:errors)", "",

@@ -1,0 +1,68 @@
+"""``telecath experiment paths --lockstep --control closed``: open and closed loop side by side."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+
+from telecath.cli import main
+
+# T 5 -> 10 mm, R 0 -> 45 -> 0 deg at B 15 -> 25 deg: a few seconds simulated per mode
+SMALL = """
+name = "small"
+kind = "path"
+repeat = 1
+lead_in_s = 0.3
+[[setup]]
+to = [5, 0, 15]
+[[cycle]]
+to = [10, 45, 25]
+[[cycle]]
+to = [5, 0, 15]
+"""
+
+
+@pytest.fixture
+def small_scenario(tmp_path):
+    path = tmp_path / "small.toml"
+    path.write_text(SMALL)
+    return path
+
+
+def _closed(capsys, out, scenario, *argv: str) -> dict:
+    assert main(["experiment", "paths", "--lockstep", "--control", "closed", "--scenario", str(scenario),
+                 "--jobs", "2", "--out", str(out), "--json", *argv]) == 0
+    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+
+def test_closed_loop_is_reported_beside_open_loop_with_overlaid_figures(capsys, tmp_path, small_scenario):
+    summary = _closed(capsys, tmp_path / "a", small_scenario, "--delay", "50ms", "--loss", "5%")
+    rows = summary["closed_loop"]["rows"]
+    assert [(r["scenario"], r["plane"]) for r in rows] == [("small", p) for p in ("x-y", "x-z", "y-z")]
+    assert all(r["cell"] == "both ways: delay 50ms, loss 5% (bernoulli)" for r in rows)
+    assert all(r["closed_holds"] == 0 for r in rows)
+    # The open-loop error of the shaft play and the dead zone is taken up by the loop (generous bound).
+    worst_open, worst_closed = max(r["open_mee_cm"] for r in rows), max(r["closed_mee_cm"] for r in rows)
+    assert worst_open > 0.2 and worst_closed < worst_open / 2, rows
+    with open(tmp_path / "a" / "closed_loop.csv", newline="") as fh:
+        assert [float(r["closed_mee_cm"]) for r in csv.DictReader(fh)] == [r["closed_mee_cm"] for r in rows]
+    markdown = (tmp_path / "a" / "closed_loop.md").read_text()
+    assert "| both ways: delay 50ms, loss 5% (bernoulli) | small | x-y |" in markdown
+    assert "![small_open_vs_closed](small_open_vs_closed.png)" in markdown
+    assert summary["closed_loop"]["figures"] == [str(tmp_path / "a" / "small_open_vs_closed.png")]
+    assert (tmp_path / "a" / "small_open_vs_closed.png").stat().st_size > 10_000
+    assert summary["control"] == "closed" and "Closed loop" in (tmp_path / "a" / "report.md").read_text()
+
+
+def test_the_same_seed_gives_the_same_closed_loop_numbers(capsys, tmp_path, small_scenario):
+    first = _closed(capsys, tmp_path / "a", small_scenario, "--no-plots")["closed_loop"]["rows"]
+    second = _closed(capsys, tmp_path / "b", small_scenario, "--no-plots")["closed_loop"]["rows"]
+    assert first == second
+
+
+def test_closed_loop_without_lockstep_is_a_one_line_error(capsys, small_scenario):
+    assert main(["experiment", "paths", "--control", "closed", "--scenario", str(small_scenario)]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--control closed" in err[0] and "--lockstep" in err[0]
