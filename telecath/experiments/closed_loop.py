@@ -45,7 +45,13 @@ def tracker_config(rate_hz: float = AURORA_RATE_HZ, latency_s: float = DEFAULT_L
     try:
         return TrackerConfig(rate_hz=rate_hz, latency_s=latency_s, noise_mm=noise_mm, dropout=dropout, seed=seed)
     except ValueError as exc:
-        raise UserError(f"--tracker-*: {exc}") from None
+        field_name, _, problem = str(exc).removeprefix("tracker ").partition(": ")
+        if field_name == "latency_s":  # the flag is in ms
+            raise UserError(f"--tracker-latency: must be >= 0 and < 1000 ms, got {latency_s * 1e3:g}") from None
+        raise UserError(f"{_TRACKER_FLAGS.get(field_name, '--tracker-*')}: {problem or exc}") from None
+
+
+_TRACKER_FLAGS = {"rate_hz": "--tracker-rate", "noise_mm": "--tracker-noise", "dropout": "--tracker-dropout"}
 
 
 def controller_model(settings: ClosedLoopSettings, play_t_mm: float, play_r_deg: float, marker_g: float):
@@ -154,7 +160,8 @@ def overlay_figure(plt, name: str, open_plot: dict, closed_plot: dict, png) -> N
 
 def write_comparison(out, open_results: list[dict], closed_results: list[dict], settings: ClosedLoopSettings,
                      plots: bool = True) -> dict:
-    """``out/closed_loop.md``, ``closed_loop.csv`` and ``<path>_open_vs_closed.png`` (first cell); the rows."""
+    """``out/closed_loop.md``, ``closed_loop.csv`` and ``<path>_open_vs_closed[_<cell>].png`` (per sweep cell);
+    the rows and the figures' paths."""
     import csv
 
     out = Path(out)

@@ -66,3 +66,16 @@ def test_closed_loop_without_lockstep_is_a_one_line_error(capsys, small_scenario
     assert main(["experiment", "paths", "--control", "closed", "--scenario", str(small_scenario)]) != 0
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--control closed" in err[0] and "--lockstep" in err[0]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (("--tracker-rate", "300"), "--tracker-rate: must be 40 to 250 Hz, got 300"),
+    (("--tracker-latency", "1500"), "--tracker-latency: must be >= 0 and < 1000 ms, got 1500"),
+    (("--tracker-noise", "-1"), "--tracker-noise: must be 0 to 20 mm"),
+    (("--tracker-dropout", "1"), "--tracker-dropout: must be in [0, 1)"),
+])
+def test_bad_tracker_flags_are_one_line_errors_naming_the_flag(capsys, tmp_path, small_scenario, argv, message):
+    assert main(["experiment", "paths", "--lockstep", "--control", "closed", "--scenario", str(small_scenario),
+                 "--out", str(tmp_path / "x"), *argv]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0]
