@@ -281,6 +281,7 @@ class LiveCatheter:
         self.rod_ticks = 0
         self.true_force = Forces.ZERO
         self.tip_force_n = (0.0, 0.0, 0.0)
+        self.tip_force_peak_n = 0.0  # the largest |wall force on the tip| so far (N)
         self.joints = Joints.ZERO
         self.steps = 0
         self.node_count = rod.nodes if rod is not None else 0
@@ -333,6 +334,7 @@ class LiveCatheter:
             tip_r = 0.0
             self.tip_force_n = tuple(float(v) for v in tip_t * self._axis)
         self.true_force = Forces(shaft.T_n + tip_t, shaft.R_mnm + tip_r, shaft.B_mnm)
+        self.tip_force_peak_n = max(self.tip_force_peak_n, math.sqrt(sum(v * v for v in self.tip_force_n)))
         return self.true_force
 
     def _joined(self, now: float) -> tuple[float, float]:
@@ -396,7 +398,8 @@ class LiveCatheter:
                 "rod_error": None if self.rod is None else self.rod.error}
 
     def summary(self) -> dict:
-        return {**self.map.summary(), **self.status(), "rod_steps": 0 if self.rod is None else self.rod.steps}
+        return {**self.map.summary(), **self.status(), "rod_steps": 0 if self.rod is None else self.rod.steps,
+                "contact_force_peak_n": round(self.tip_force_peak_n, 4)}
 
     def close(self) -> None:
         if self.rod is not None:

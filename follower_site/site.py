@@ -15,6 +15,7 @@ from follower_site.catheter_sim import TipPublisher
 from follower_site.core import FollowerCore, FollowerCoreConfig, FollowerInbox
 from follower_site.device_io import follower_tick
 from follower_site.report import follower_status, follower_summary
+from follower_site.rod_worker import LiveCatheter, RodShape
 from follower_site.shape import DEFAULT_SHAPE_HZ, ShapePublisher, TipMapShape, wall_of
 from telecath.core import keys
 from telecath.core.loop import LoopTimer, Periodic, StopFlag, run_fixed_rate
@@ -43,7 +44,9 @@ class FollowerSite:
     def __init__(self, runtime: SiteRuntime, device: FollowerDevice, config: FollowerConfig = FollowerConfig(),
                  haptics=None, catheter=None):
         self.rt = runtime
-        self.catheter = catheter  # follower_site.catheter_sim.CatheterSim: the simulated tip (None: no tip stream)
+        # follower_site.catheter_sim.CatheterSim, or rod_worker.LiveCatheter (the live rod in the vessel, stepped
+        # by the device's update: the loop only reads its newest sample): the simulated tip (None: no tip stream)
+        self.catheter = catheter
         self.device = device
         self.config = config
         # a device with a feeder (follower_site.mechanism_device) reports its phase and faults
@@ -66,8 +69,7 @@ class FollowerSite:
         self.feedback_pub = link.publisher("feedback")
         self.event_pub = link.publisher("event")
         self.tip_pub = TipPublisher(link) if catheter is not None else None
-        # the centerline's source: a live rod model replaces TipMapShape here (follower_site/shape.py)
-        self.shape_pub = ShapePublisher(link, TipMapShape(catheter), wall_of(device)) if catheter is not None else None
+        self.shape_pub = ShapePublisher(link, _shape_source(catheter), wall_of(device)) if catheter is not None else None
         self._liveliness_sub = runtime.zenoh.liveliness().declare_subscriber(
             keys.liveliness_pattern(runtime.session_name, "master"), self._on_master_liveliness, history=True)
         runtime.declare_alive(self.instance_id)
@@ -163,3 +165,9 @@ class FollowerSite:
             pass
         self.device.close()
 
+
+def _shape_source(catheter):
+    """The centerline source: the live rod's nodes (the tip map's curve while it stands in), else the tip map's."""
+    if isinstance(catheter, LiveCatheter):
+        return RodShape(catheter, TipMapShape(catheter.map))
+    return TipMapShape(catheter)

@@ -85,6 +85,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--secure", action="store_true",
                         help="run the sites through a local router over mutual TLS with access control, with a "
                              "fresh deployment (telecath deploy init) in the log directory (docs/deployment.md)")
+    parser.add_argument("--wall", choices=("vessel",),
+                        help="vessel: the follower's live catheter meets a vessel's end wall (introducer friction, the "
+                             "load cell at the feeder); the summary shows the contact (default: free space)")
+    parser.add_argument("--wall-stiffness", metavar="N/M", help="--wall: its stiffness, 100 to 2000 N/m (default 1000)")
+    parser.add_argument("--wall-position", metavar="MM", help="--wall: the wall's follower T (default 10 mm)")
     add_rate_argument(parser)
     add_demo_loop_arguments(parser)
     add_impairment_arguments(parser)
@@ -104,6 +109,7 @@ def run(args: argparse.Namespace) -> int:
     for fault in faults:
         if fault.at_s >= duration:
             raise UserError(f"--fault: {fault.kind}@{fault.at_s:g}s is not before the end (--duration {duration:g}s)")
+    wall_argv = _wall_argv(args)
     port = args.port or free_tcp_port()
     if not 0 < port < 65536:
         raise UserError(f"--port: {port} is not a TCP port")
@@ -116,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
     observer = view = None
     t_fault: dict[str, float] = {}
     last_status: dict = {}
+    contact = _ContactSamples() if args.wall else None
     # start-up: the deployment (cryptography) loads only for --secure
     secure = _secure_loopback(log_dir, session, port) if args.secure else None
     endpoint = secure.endpoint if secure is not None else endpoint
@@ -125,6 +132,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             sites.start_follower("--watchdog", args.watchdog, "--summary", str(log_dir / "follower.json"),
                                  *(["--stroke-mm", args.stroke_mm] if args.stroke_mm else []), *loop_argv["follower"],
+                                 *wall_argv,
                                  *(boards.site_flags("follower") if boards else []))
             sites.start_master("--duration", str(duration), "--operator", args.operator,
                                "--summary", str(log_dir / "master.json"), *loop_argv["master"],
@@ -134,7 +142,7 @@ def run(args: argparse.Namespace) -> int:
                                    if secure is not None else ["--connect", endpoint])
             observer = Observer(session, endpoint, transport=secure.observer_transport() if secure else None,
                                 query_timeout_s=0.3)
-            _watch(args, sites, observer, faults, t_fault, duration)
+            _watch(args, sites, observer, faults, t_fault, duration, contact)
         finally:
             last_status = observer.latest if observer else {}
             loops = {name: (child.ready_event() or {}).get("loop") if child is not None else None
@@ -146,6 +154,8 @@ def run(args: argparse.Namespace) -> int:
     summary = _summarize(log_dir, last_status, t_fault, duration, profile.to_dict(), session, endpoint)
     for name, loop in loops.items():
         summary["sites"][name]["loop_tuning"] = loop
+    if contact is not None:
+        summary["contact"] = contact.summary(log_dir, last_status)
     if secure is not None:  # certificate common name -> links it opened to the router
         summary["identities"] = secure.router.connected()
     if not args.json:
@@ -181,8 +191,58 @@ class _EmulatedBoards:
             child.stop()
 
 
+def _wall_argv(args: argparse.Namespace) -> list[str]:
+    """The follower's wall flags (``--wall vessel``); UserError for wall flags that cannot apply."""
+    if args.wall is None:
+        if args.wall_stiffness or args.wall_position:
+            raise UserError(f"{'--wall-stiffness' if args.wall_stiffness else '--wall-position'}: needs --wall vessel")
+        return []
+    if args.boards == "emulated":
+        raise UserError("--wall vessel: the vessel meets the simulated mechanism; not with --boards emulated")
+    return ["--wall", args.wall, *(["--wall-stiffness", args.wall_stiffness] if args.wall_stiffness else []),
+            *(["--wall-position", args.wall_position] if args.wall_position else [])]
+
+
+class _ContactSamples:
+    """``--wall vessel``: the force at the feeder the follower's load cell senses against the force the
+    master feels, sampled from the sites' status as the demo polls it (a few Hz); the sample with the
+    largest sensed insertion force is kept."""
+
+    def __init__(self):
+        self.samples = 0
+        self.at_peak: dict | None = None
+
+    def observe(self, latest: dict[str, AnyStatus]) -> None:
+        follower, master = latest.get("follower"), latest.get("master")
+        if follower is None or follower.force is None:
+            return
+        self.samples += 1
+        sensed = follower.force.T_n
+        if self.at_peak is None or abs(sensed) > abs(self.at_peak["sensed_n"]):
+            felt = master.force.T_n if master is not None and master.force is not None else None
+            tip = follower.tip
+            self.at_peak = {"t": round(follower.t, 3), "sensed_n": sensed, "felt_n": felt,
+                            "tip_contact_force_n": tip.contact_force_n if tip is not None else None}
+
+    def summary(self, log_dir: Path, last_status: dict[str, AnyStatus]) -> dict:
+        follower = load_summary(log_dir / "follower.json", FollowerSummary) or last_status.get("follower")
+        master = load_summary(log_dir / "master.json", MasterSummary) or last_status.get("master")
+        catheter = follower.catheter if isinstance(follower, FollowerSummary) and follower.catheter else {}
+        tip = follower.tip if follower is not None else None
+        return msgspec.to_builtins({
+            "feeder_at_peak": self.at_peak, "status_samples": self.samples,
+            "feeder_final": {"sensed_n": follower.force.T_n if follower is not None and follower.force else None,
+                             "felt_n": master.force.T_n if master is not None and master.force else None},
+            "tip_contact_force_peak_n": catheter.get("contact_force_peak_n"),
+            "tip_source": tip.source if tip is not None else None,
+            "rod_fallbacks": tip.fallbacks if tip is not None else None,
+            "rod_realtime_factor": tip.rod_realtime_factor if tip is not None else None,
+            "rod_error": tip.rod_error if tip is not None else None,
+        })
+
+
 def _watch(args: argparse.Namespace, sites: SitePair, observer, faults: list[Fault], t_fault: dict[str, float],
-           duration: float) -> None:
+           duration: float, contact: _ContactSamples | None = None) -> None:
     """Inject the faults on time and show progress until the master's run is over."""
     master = sites.master
     t_start = time.monotonic()
@@ -215,6 +275,10 @@ def _watch(args: argparse.Namespace, sites: SitePair, observer, faults: list[Fau
                 next_progress += 1.0
                 observer.poll()
                 _progress(observer.latest, elapsed, duration)
+            if contact is not None:
+                if runner is None:
+                    observer.poll()  # the live view polls on its own thread
+                contact.observe(observer.latest)
             observer.wait_next(0.05 if pending else 0.25)
     finally:
         if runner is not None:
@@ -321,6 +385,10 @@ def _summarize(log_dir: Path, last_status: dict[str, AnyStatus], t_fault: dict, 
     })
 
 
+def _newtons(value) -> str:
+    return "-" if value is None else f"{value:.3f} N"
+
+
 def _secure_loopback(log_dir: Path, session: str, port: int):
     from transport.deployment.local_router import SecureLoopback
 
@@ -353,6 +421,15 @@ def _print_human(summary: dict) -> None:
     if summary["hold_latency_ms"] is not None:
         table.add_row("HOLD latency", f"{summary['hold_latency_ms']} ms after the fault")
     table.add_row("dropped", json.dumps(summary["dropped"]) or "none")
+    contact = summary.get("contact")
+    if contact:
+        peak, final = contact["feeder_at_peak"] or {}, contact["feeder_final"]
+        table.add_row("contact: feeder force", f"sensed {_newtons(peak.get('sensed_n'))} / felt "
+                      f"{_newtons(peak.get('felt_n'))} at the largest sensed (of {contact['status_samples']} "
+                      f"samples); at the end sensed {_newtons(final['sensed_n'])} / felt {_newtons(final['felt_n'])}")
+        table.add_row("contact: tip", f"wall force peak {_newtons(contact['tip_contact_force_peak_n'])}, model "
+                      f"{contact['tip_source']} ({contact['rod_fallbacks']} fallbacks to the tip map, real-time "
+                      f"factor {contact['rod_realtime_factor']}{', ' + contact['rod_error'] if contact['rod_error'] else ''})")
     if "identities" in summary:
         table.add_row("secure link", f"mutual TLS + ACL via {summary['endpoint']}; connected: "
                                      + (", ".join(summary["identities"]) or "nobody"))

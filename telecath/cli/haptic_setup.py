@@ -17,8 +17,14 @@ from master_site.haptics import MASTER_TRACE_FIELDS
 from sim.operator import ContactScript, ImpedanceOperator
 from sim.tissue import ContactEnvironment, TissueWall, parse_wall_position, parse_wall_stiffness
 from telecath.core.coupling import COUPLING_KINDS
+from telecath.core.errors import UserError
+from telecath.core.units import parse_positive_float
 
 HAND_SCRIPTS = ("contact",)
+WALL_KINDS = ("tissue", "vessel")
+WALL_DEVICE = {"tissue": "lag", "vessel": "mechanism"}  # the follower device each wall is modelled on
+SITE_ROD_MODES = ("process", "off")  # follower_site.vessel_device.ROD_MODES less inline (lockstep only)
+DEFAULT_WALL_STIFFNESS = 1000.0
 
 
 def add_site_arguments(parser: argparse.ArgumentParser, name: str) -> None:
@@ -35,9 +41,16 @@ def add_site_arguments(parser: argparse.ArgumentParser, name: str) -> None:
         g.add_argument("--rate-limit", action="store_true",
                        help="limit the setpoint rate to the follower's speed limits")
     else:
+        g.add_argument("--wall", choices=WALL_KINDS,
+                       help="simulate a wall: tissue (on the joint; needs --follower-device lag) or vessel (the live "
+                            "catheter model against the vessel's end wall with introducer friction, sensed by the "
+                            "load cell; needs --follower-device mechanism) (default: none)")
         g.add_argument("--wall-stiffness", metavar="N/M",
-                       help="simulate a tissue wall of this stiffness (100 to 2000 N/m) and insertion friction")
+                       help=f"--wall: its stiffness, 100 to 2000 N/m (default {DEFAULT_WALL_STIFFNESS:g})")
         g.add_argument("--wall-position", default="10", metavar="MM", help="the wall's follower T (default 10 mm)")
+        g.add_argument("--rod", choices=SITE_ROD_MODES,
+                       help="--wall vessel: process (the live rod model in a worker process; the tip map stands in "
+                            "when it falls behind) or off (the tip map only) (default process)")
 
 
 def master_parts(args: argparse.Namespace, config, device):
@@ -50,13 +63,53 @@ def master_parts(args: argparse.Namespace, config, device):
     return config, device
 
 
+def check_wall_device(wall: str | None, device_kind: str) -> None:
+    """UserError unless the follower device ``device_kind`` (--follower-device) can meet ``wall`` (--wall)."""
+    if wall is not None and WALL_DEVICE[wall] != device_kind:
+        raise UserError(f"--wall {wall}: needs --follower-device {WALL_DEVICE[wall]}, got {device_kind} "
+                        f"(tissue: a joint-space wall on the lag follower; vessel: the catheter in the mechanism)")
+
+
 def follower_device(args: argparse.Namespace, limits):
-    """The lag follower, or the lag follower against a tissue wall (``--wall-stiffness``)."""
-    if args.wall_stiffness is None:
+    """The lag follower, the lag follower against a tissue wall (``--wall tissue``), or the mechanism
+    whose live catheter meets the vessel (``--wall vessel``, homed)."""
+    if args.wall is None:
+        if args.wall_stiffness is not None or args.rod is not None:
+            raise UserError(f"{'--wall-stiffness' if args.wall_stiffness is not None else '--rod'}: "
+                            "needs --wall tissue or --wall vessel")
         return LagFollowerDevice(limits=limits)
-    wall = TissueWall(position_mm=parse_wall_position(args.wall_position, "--wall-position"),
-                      stiffness_n_per_m=parse_wall_stiffness(args.wall_stiffness))
-    return ContactFollowerDevice(ContactEnvironment(wall=wall), limits=limits)
+    check_wall_device(args.wall, getattr(args, "follower_device", "lag"))
+    position = parse_wall_position(args.wall_position, "--wall-position")
+    stiffness = parse_wall_stiffness(args.wall_stiffness or repr(DEFAULT_WALL_STIFFNESS))
+    if args.wall == "tissue":
+        if args.rod is not None:
+            raise UserError("--rod: the live rod runs with --wall vessel only")
+        wall = TissueWall(position_mm=position, stiffness_n_per_m=stiffness)
+        return ContactFollowerDevice(ContactEnvironment(wall=wall), limits=limits)
+    # start-up: the vessel, the rod worker and the mechanism load only for --wall vessel
+    from follower_site import mechanism_device
+    from follower_site.vessel_device import live_catheter, vessel_environment, vessel_mechanism
+
+    tip_rate = parse_positive_float(args.tip_rate, "--tip-rate", strict=False)
+    if tip_rate == 0:
+        raise UserError("--tip-rate: --wall vessel needs the catheter model (a rate > 0)")
+    config = mechanism_device.config_from_args(args, limits)
+    catheter = live_catheter(vessel_environment(position, stiffness), rod=args.rod or "process",
+                             tip_rate_hz=tip_rate)
+    try:
+        return vessel_mechanism(catheter, config=config)
+    except BaseException:
+        catheter.close()
+        raise
+
+
+def follower_catheter(args: argparse.Namespace, device):
+    """The site's catheter model: the mechanism's live catheter with --wall vessel, else --tip-rate's."""
+    from follower_site import catheter_sim
+    from follower_site.rod_worker import LiveCatheter
+
+    loads = getattr(device, "loads", None)
+    return loads if isinstance(loads, LiveCatheter) else catheter_sim.from_args(args)
 
 
 def follower_haptics(args: argparse.Namespace, device, rate_hz: float):

@@ -154,7 +154,7 @@ def _run_site(args: argparse.Namespace, site: str, session: str, rate: float, du
         node = MasterSite(runtime, device, config, session_id=args.session_id)
     else:
         # start-up: the follower's own site (numpy), not loaded by `telecath master`
-        from follower_site import catheter_sim, mechanism_device, serial_device
+        from follower_site import mechanism_device, serial_device
         from follower_site.core import FollowerCoreConfig
         from follower_site.safety import SafetyConfig
         from follower_site.site import FollowerConfig, FollowerSite
@@ -171,7 +171,8 @@ def _run_site(args: argparse.Namespace, site: str, session: str, rate: float, du
         device = serial_device.device_from_args(args, safety.limits, device)  # --follower-device serial:PATH, homed
         haptics = haptic_setup.follower_haptics(args, device, rate)
         runtime = SiteRuntime("follower", session, transport, profile)
-        node = FollowerSite(runtime, device, config, haptics=haptics, catheter=catheter_sim.from_args(args))
+        node = FollowerSite(runtime, device, config, haptics=haptics,
+                            catheter=haptic_setup.follower_catheter(args, device))
 
     viewer = _start_dashboard(session, transport) if args.dashboard and not args.headless else None
     stop = StopFlag()

@@ -100,6 +100,14 @@ class TipStatus(msgspec.Struct):
     position_cm: tuple[float, float, float]
     tip_angle_deg: float = 0.0
     rate_hz: float = 0.0
+    # with the live rod in the vessel (follower_site/rod_worker.py LiveCatheter); None without it
+    source: str | None = None  # rod_model or tip_map (the fallback)
+    fallbacks: int = 0  # rod -> tip map switches
+    fallback_ticks: int = 0
+    rod_ticks: int = 0
+    contact_force_n: tuple[float, float, float] | None = None  # the wall's force on the tip, world frame (N)
+    rod_realtime_factor: float | None = None
+    rod_error: str | None = None
 
 
 class SerialLinkStatus(msgspec.Struct):

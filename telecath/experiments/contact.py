@@ -16,6 +16,7 @@ import math
 import tempfile
 from pathlib import Path
 
+import msgspec
 import numpy as np
 from rich.console import Console
 from rich.table import Table
@@ -48,13 +49,34 @@ STABLE_GROWTH = 1.0
 WINDOW_S = 2.0  # late window: the last WINDOW_S of the run
 EARLY_WINDOW_S = 1.0  # early window: the first EARLY_WINDOW_S after the tip reaches the wall
 FREE_SPACE_WINDOW_S = 0.3
+WALL_OF_DEVICE = {"lag": "tissue", "mechanism": "vessel"}  # the wall each follower device is modelled against
+
+
+def wall_from_args(args: argparse.Namespace) -> str:
+    """``--wall`` (default: the ``--follower-device``'s); UserError for a wall that device cannot meet."""
+    wall = args.wall or WALL_OF_DEVICE[args.follower_device]
+    if wall != WALL_OF_DEVICE[args.follower_device]:
+        need = next(d for d, w in WALL_OF_DEVICE.items() if w == wall)
+        raise UserError(f"--wall {wall}: needs --follower-device {need}, got {args.follower_device} (tissue: a "
+                        "joint-space wall on the lag follower; vessel: the catheter in the mechanism)")
+    return wall
 
 
 # ----------------------------------------------------------------------------- contact
 def add_contact_arguments(parser: argparse.ArgumentParser) -> None:
     add_session_argument(parser, default="experiment")
     parser.add_argument("--coupling", choices=COUPLING_KINDS, default="tdpa", help="bilateral coupling (default tdpa)")
-    parser.add_argument("--wall-stiffness", default="1000", metavar="N/M", help="tissue wall stiffness, 100 to 2000 N/m "
+    parser.add_argument("--follower-device", choices=tuple(WALL_OF_DEVICE), default="lag",
+                        help="lag: the first-order lag follower against a joint-space tissue wall; mechanism: the "
+                             "handler + feeder whose live catheter meets the vessel, the force from its load cell "
+                             "(default lag)")
+    parser.add_argument("--wall", choices=tuple(WALL_OF_DEVICE.values()),
+                        help="tissue (with --follower-device lag) or vessel (with --follower-device mechanism) "
+                             "(default: the device's)")
+    parser.add_argument("--rod", choices=("live", "off"), default="live",
+                        help="--wall vessel: live (the rod model: a worker process beside the follower's loop, or "
+                             "stepped on the simulated clock with --lockstep) or off (the tip map only) (default live)")
+    parser.add_argument("--wall-stiffness", default="1000", metavar="N/M", help="wall stiffness, 100 to 2000 N/m "
                         "(default 1000)")
     parser.add_argument("--wall-position", default="10", metavar="MM",
                         help="the wall's distance from the follower's start position (default 10 mm)")
@@ -77,6 +99,10 @@ def run_contact(args: argparse.Namespace) -> int:
     session = session_from_args(args)
     rate = rate_from_args(args)
     profile = profile_from_args(args)
+    wall_kind = wall_from_args(args)
+    if args.rod != "live" and wall_kind != "vessel":
+        raise UserError(f"--rod {args.rod}: the rod model runs with --wall vessel only")
+    rod_argv = ["--rod", "process" if args.rod == "live" else "off"] if wall_kind == "vessel" else []
     stiffness = parse_wall_stiffness(args.wall_stiffness)
     wall = parse_wall_position(args.wall_position, "--wall-position")
     duration = parse_duration(args.duration, "--duration")
@@ -94,7 +120,8 @@ def run_contact(args: argparse.Namespace) -> int:
     log_dir.mkdir(parents=True, exist_ok=True)
     shared = ["--session", session, "--rate", str(rate), "--coupling", args.coupling, *impairment_argv(args)]
     with SitePair(log_dir, shared, endpoint) as sites:
-        sites.start_follower("--wall-stiffness", repr(stiffness), "--wall-position", repr(wall),
+        sites.start_follower("--follower-device", args.follower_device, "--wall", wall_kind,
+                             *rod_argv, "--wall-stiffness", repr(stiffness), "--wall-position", repr(wall),
                              "--watchdog", f"{watchdog * 1e3:g}ms", "--max-age", f"{max_age * 1e3:g}ms",
                              "--trace", str(log_dir / "follower.npz"), "--summary", str(log_dir / "follower.json"))
         sites.start_master("--duration", str(duration), "--hand", "contact", "--contact-at", repr(wall),
@@ -112,6 +139,8 @@ def run_contact(args: argparse.Namespace) -> int:
     # HOLDs while the master ran (its exit at the end shows up as a final "master_gone")
     result["follower_holds"] = sum(1 for e in follower_summary.hold_events if e.reason != "master_gone")
     result["dropped"] = follower_summary.dropped
+    # the tip model: with the vessel, whether the live rod kept up (source, fallbacks) and the wall's force on it
+    result["tip"] = msgspec.to_builtins(follower_summary.tip) if follower_summary.tip is not None else None
     return _report_contact(args, result, stiffness, wall, duration, rate, profile, str(log_dir))
 
 
@@ -123,7 +152,9 @@ def _run_contact_lockstep(args: argparse.Namespace, rate: float, profile, stiffn
 
     run = ContactRun(coupling=args.coupling, m2f=profile.spec_for("master_to_follower", "command"),
                      f2m=profile.spec_for("follower_to_master", "feedback"), seed=args.seed, wall_mm=wall,
-                     wall_stiffness=stiffness, duration_s=duration, rate_hz=rate)
+                     wall_stiffness=stiffness, duration_s=duration, rate_hz=rate,
+                     follower_device=args.follower_device, wall=wall_from_args(args),
+                     rod="inline" if args.rod == "live" else "off")
     master, follower = simulate_contact(run)
     try:
         result = analyze_traces(master, follower, wall_mm=wall, delay_m2f_s=run.m2f.delay_s)
@@ -141,7 +172,8 @@ def _run_contact_lockstep(args: argparse.Namespace, rate: float, profile, stiffn
 def _report_contact(args: argparse.Namespace, result: dict, stiffness: float, wall: float, duration: float,
                     rate: float, profile, logs: str | None) -> int:
     """Add the run's settings to ``result`` and print it (a JSON line with ``--json``, else a table)."""
-    result.update({"experiment": "contact", "coupling": args.coupling, "wall_stiffness_n_per_m": stiffness,
+    result.update({"experiment": "contact", "coupling": args.coupling, "follower_device": args.follower_device,
+                   "wall": wall_from_args(args), "rod": args.rod, "wall_stiffness_n_per_m": stiffness,
                    "wall_position_mm": wall, "duration_s": duration, "rate_hz": rate,
                    "impairment": profile.to_dict(), "logs": logs})
     if args.json:
