@@ -263,7 +263,7 @@ class McuSim:
         tau1 = min(tau, self.config.extrapolation_s)
         v1 = v0 + a0 * tau1
         stops = v1 * v0 < 0.0  # the acceleration would reverse it: stop at the zero crossing
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             t1 = np.where(stops, -v0 / np.where(a0 == 0.0, 1.0, a0), tau1)
         p1 = self.target + v0 * t1 + 0.5 * a0 * t1 * t1
         v1 = np.where(stops, 0.0, v1)
