@@ -29,6 +29,7 @@ from transport.serial.port import BoardRefused, BoardTimeout, PortSpec, SerialLi
 FLAG = "--follower-device"
 COUNT_SIZE_TOLERANCE = 1e-6  # relative: the board sends float32
 HOMING_TIMEOUT_S = 120.0
+CONFIG_READ_RETRIES = 3  # a read-back lost to a corrupted frame is asked again (the read changes nothing)
 _GRIPS = tuple(GripState(name) for name in GRIP_STATES)
 _PHASES = tuple(HomingPhase(name) for name in HOMING_PHASES)
 _ZERO5 = (0.0,) * 5
@@ -74,7 +75,7 @@ class SerialFollowerMcu:
         config = []
         for i, key in enumerate(DRIVE_KEYS):
             try:
-                reply = self.link.request(ConfigGet(index=i))
+                reply = self.link.request(ConfigGet(index=i), retries=CONFIG_READ_RETRIES)
             except (BoardTimeout, BoardRefused) as exc:
                 raise UserError(f"{FLAG} {self.link.spec.text}: reading drive {key}'s configuration: {exc}") from None
             expected = self.count_size[i]

@@ -29,6 +29,7 @@ from transport.serial.port import BoardRefused, BoardTimeout, PortSpec, SerialLi
 FLAG = "--master-device"
 AXIS_NAMES = ("T", "R", "B")
 COUNT_SIZE_TOLERANCE = 1e-6
+CONFIG_READ_RETRIES = 3  # a read-back lost to a corrupted frame is asked again (the read changes nothing)
 # what the host expects of the Mega (the paper's tab:motors, master columns; master_site/haptic_device.py)
 EXPECTED_COUNT_SIZE = tuple(a.count / s for a, s in zip(MASTER_AXES, POSITION_SI))  # mm, deg, deg per count
 MOTOR_TORQUE_LIMIT = tuple(a.force_limit / s for a, s in zip(MASTER_AXES, FORCE_SI))  # N, mN·m, mN·m
@@ -99,7 +100,7 @@ class SerialMasterDevice:
         axes = []
         for i, name in enumerate(AXIS_NAMES):
             try:
-                reply = self.link.request(ConfigGet(index=i))
+                reply = self.link.request(ConfigGet(index=i), retries=CONFIG_READ_RETRIES)
             except (BoardTimeout, BoardRefused) as exc:
                 raise UserError(f"{FLAG} {self.link.spec.text}: reading axis {name}'s configuration: {exc}") from None
             if not isinstance(reply, AxisConfig) or not math.isclose(reply.count_size, self.expected_count_size[i],

@@ -209,8 +209,20 @@ class SerialLink:
             self._lost(port)
             return False
 
-    def request(self, message: Message, timeout_s: float = 0.5) -> Message:
-        """Send and wait for the response that names this frame's seq (an Error raises BoardRefused)."""
+    def request(self, message: Message, timeout_s: float = 0.5, retries: int = 0) -> Message:
+        """Send and wait for the response that names this frame's seq (an Error raises BoardRefused).
+
+        ``retries``: for a read that may be repeated (a configuration read-back, a ping), send it again
+        this many times when no answer came: on a noisy line a corrupted request or reply is lost."""
+        for attempt in range(retries + 1):
+            try:
+                return self._request_once(message, timeout_s)
+            except BoardTimeout:
+                if attempt == retries or self._closed:
+                    raise
+        raise AssertionError("unreachable")
+
+    def _request_once(self, message: Message, timeout_s: float) -> Message:
         with self._cond:
             seq = self.send(message)
             if seq is None:
