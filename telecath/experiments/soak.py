@@ -80,7 +80,8 @@ class SoakReport:
     holds: int  # the follower's HOLDs after it first engaged
     not_engaged_samples: dict[str, int]  # status samples after the warm-up that were not ENGAGED, per site
     final: dict[str, MasterStatus | FollowerStatus]
-    hold_events: list[HoldEvent] = field(default_factory=list)  # the follower's, from its summary
+    t_end: float = 0.0  # time.monotonic() when the sampling ended (s)
+    hold_events: list[HoldEvent] = field(default_factory=list)  # the follower's until t_end, from its summary
     feeder_faults: list[dict] = field(default_factory=list)  # {t, fault, phase}: the feeder's, from its summary
 
     def to_dict(self) -> dict:
@@ -126,7 +127,8 @@ def run_soak(config: SoakConfig, work_dir: Path, on_progress: Callable[[float], 
                 observer.close()
     summary = load_summary(work_dir / "follower.json", FollowerSummary)
     if summary is not None:
-        report.hold_events = list(summary.hold_events)
+        # the sites' clock is this one (CLOCK_MONOTONIC); the master_gone HOLD of the shutdown is not the soak's
+        report.hold_events = [e for e in summary.hold_events if e.t <= report.t_end]
         report.feeder_faults = list(summary.feeder_totals.faults) if summary.feeder_totals is not None else []
     return report
 
@@ -161,7 +163,7 @@ def _sample(config: SoakConfig, sites: SitePair, observer: Observer, pids: dict[
     follower = latest.get("follower")
     holds = follower.holds - (holds_at_start or 0) if follower is not None else -1
     loops = {site: _windows(histograms[site], config) for site in SITES}
-    return SoakReport(config, memory, loops, holds, not_engaged, latest)
+    return SoakReport(config, memory, loops, holds, not_engaged, latest, t_end=time.monotonic())
 
 
 def _windows(snapshots: list[tuple[float, list]], config: SoakConfig) -> LoopWindows:
