@@ -27,6 +27,7 @@ import numpy as np
 
 from telecath.core.errors import UserError
 from telecath.core.joints import Joints
+from telecath.core.loop import Schedule
 from telecath.core.messages import TipState
 from telecath.core.units import parse_positive_float
 
@@ -58,7 +59,7 @@ class CatheterSim:
         self.rate_hz = rate_hz
         self.map_info = dict(map_info or {})
         self.knob_state = tip_map.kinematics.knob.initial_state()
-        self._next = None
+        self._schedule = Schedule(self.period_s)
         self.position_cm = np.zeros(3)
         self.direction = np.array([1.0, 0.0, 0.0])
         self.tip_angle_deg = 0.0
@@ -82,13 +83,8 @@ class CatheterSim:
 
     def maybe_step(self, now: float, measured: Joints) -> bool:
         """Step if a sample is due at ``now`` (absolute schedule, no drift); True if it stepped."""
-        if self._next is None:
-            self._next = now
-        if now < self._next:
+        if not self._schedule.due(now):
             return False
-        self._next += self.period_s
-        if self._next <= now:  # fell behind (a long tick): resynchronize instead of bursting
-            self._next = now + self.period_s
         self.step(measured)
         return True
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from follower_site.shape import SOURCE_ROD_MODEL, SOURCE_TIP_MAP, rod_nodes_to_world_cm
 from telecath.core.joints import Forces, Joints
+from telecath.core.loop import Schedule
 from telecath.core.messages import TipState
 
 ROD_DT_S = 0.005
@@ -268,10 +269,10 @@ class LiveCatheter:
         self._axis = np.asarray(kin.frame.insertion_axis, dtype=float)
         self._axis /= np.linalg.norm(self._axis)
         self._rest_axial_cm: float | None = None
-        self._next: float | None = None
+        self._tip_schedule = Schedule(self.period_s)  # tip samples for the site
         self._sample: _Sample | None = None
         self._previous: _Sample | None = None
-        self._map_next: float | None = None
+        self._map_schedule = Schedule(self.period_s)  # the knob, transmission and tip map
         self._shaft_offset_mm = 0.0
         self._shaft = Forces.ZERO  # lumen + knob at the tip rate, plus the introducer (below)
         self._shaft_introducer = (0.0, 0.0)
@@ -294,14 +295,11 @@ class LiveCatheter:
         ``CatheterSim``; between their steps the shaft follows the handler's T rigidly. The rod's
         samples (every dt) are joined linearly, one sample late, so the loads are continuous."""
         sim = self.map
-        if self._map_next is None or now >= self._map_next:
+        if self._map_schedule.due(now):
             sim.step(q)
             self._shaft_offset_mm = sim.shaft_T_mm - q.T_mm
             self._shaft = self.environment.shaft_forces(q, qd)
             self._shaft_introducer = self.environment.introducer.forces(qd)
-            self._map_next = (now if self._map_next is None else self._map_next) + self.period_s
-            if self._map_next <= now:
-                self._map_next = now + self.period_s
         shaft_T = q.T_mm + self._shaft_offset_mm
         if self._rest_axial_cm is None:
             self._rest_axial_cm = float((sim.position_cm - self._frame.base_origin_cm(sim.shaft_T_mm)) @ self._axis)
@@ -357,13 +355,8 @@ class LiveCatheter:
     # ---------------------------------------------------------------- the site's side (tip stream, status)
     def maybe_step(self, now: float, measured: Joints) -> bool:
         """True when a tip sample is due (the state was advanced by :meth:`loads` this tick)."""
-        if self._next is None:
-            self._next = now
-        if now < self._next:
+        if not self._tip_schedule.due(now):
             return False
-        self._next += self.period_s
-        if self._next <= now:  # fell behind (a long tick): resynchronize instead of bursting
-            self._next = now + self.period_s
         self.steps += 1
         return True
 

@@ -209,6 +209,26 @@ class Periodic:
             self.action(now)
 
 
+class Schedule:
+    """Due every ``period_s`` on an absolute grid from the first call (no drift); after a long tick
+    it resynchronizes to ``now`` instead of bursting to catch up."""
+
+    def __init__(self, period_s: float):
+        self.period_s = period_s
+        self._next: float | None = None
+
+    def due(self, now: float) -> bool:
+        """True (and the next slot booked) when a step is due at ``now``."""
+        if self._next is None:
+            self._next = now
+        if now < self._next:
+            return False
+        self._next += self.period_s
+        if self._next <= now:
+            self._next = now + self.period_s
+        return True
+
+
 def elapsed_tick(last: float | None, now: float, period: float) -> float:
     """The time (s) a tick at ``now`` integrates over: since the tick at ``last`` (``period`` for
     the first), at least 1 µs, at most :data:`MAX_TICK_S`; a loop that overran loses no time."""

@@ -490,3 +490,12 @@ def test_site_loop_flag_error_is_one_line_on_the_command_line(capsys):
         sys.setswitchinterval(interval)  # the site sets its own before it parses the loop flags
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["telecath: error: --rt-priority: must be 1-99, got '0'"]
+
+
+def test_a_schedule_keeps_its_grid_and_resynchronizes_after_a_long_tick():
+    from telecath.core.loop import Schedule
+
+    schedule = Schedule(0.01)
+    due = [t for t in (0.0, 0.004, 0.0105, 0.019, 0.0201, 0.075, 0.08, 0.0851) if schedule.due(t)]
+    # on the grid 0, 0.01, 0.02 (a late tick does not shift it); after 0.075 the grid restarts there
+    assert due == [0.0, 0.0105, 0.0201, 0.075, 0.0851]
