@@ -212,42 +212,36 @@ def test_a_host_ticking_late_and_irregularly_keeps_the_shaft_synchronized(tick_m
     """A loaded host ticks every 4-7 ms instead of 1 (seen on a 2-core box under CPU load, where the
     feeder desynced within half a second): the handler's fast stepper and the cart's slow N20 must
     not drift apart on the shaft while they insert together, hand over hand."""
-    from sim.scripted import motion_by_name
-
-    sweep = motion_by_name("sweep")
-    dev = device(stroke_mm=15.0)  # the sweep's 40 mm hand over hand: coupled strokes and regrips
-    start = dev.measured_js()
-    rng = np.random.default_rng(7)
-    t, worst = 0.0, 0.0
-    while t < 12.0:
-        t += rng.uniform(*tick_ms) * 1e-3
-        p, _ = sweep(t)
-        dev.update(t)
-        dev.servo_jp(Joints(start.T_mm + p.T_mm, start.R_deg + p.R_deg, start.B_deg + p.B_deg))
-        dev.write(t)
-        assert dev.faults() == [], (t, dev.faults())
-        worst = max(worst, abs(dev.state.strain_mm))
-    assert worst < MAX_STRAIN_MM / 2, worst
-    assert dev.feeder_summary()["regrips"] >= 2
+    faults, worst, regrips = _sweep_hand_over_hand(lambda rng: rng.uniform(*tick_ms) * 1e-3)
+    assert faults == [] and worst < MAX_STRAIN_MM / 2, (faults, worst)
+    assert regrips >= 2
 
 
 def test_a_host_at_1_khz_keeps_the_shaft_synchronized_hand_over_hand():
     """The same operator at the nominal tick: the passing twin of the test above."""
+    faults, worst, regrips = _sweep_hand_over_hand(lambda rng: 1e-3)
+    assert faults == [] and worst < MAX_STRAIN_MM / 4, (faults, worst)
+    assert regrips >= 2
+
+
+def _sweep_hand_over_hand(tick, duration_s: float = 12.0) -> tuple[list[str], float, int]:
+    """Drive the sweep (40 mm on a 15 mm stroke: coupled strokes and regrips) with host ticks of
+    ``tick(rng)`` s; (the first faults, the worst shaft strain in mm, regrips)."""
     from sim.scripted import motion_by_name
 
     sweep = motion_by_name("sweep")
     dev = device(stroke_mm=15.0)
     start = dev.measured_js()
+    rng = np.random.default_rng(7)
     t, worst = 0.0, 0.0
-    while t < 12.0:
-        t += 1e-3
+    while t < duration_s and not dev.faults():
+        t += tick(rng)
         p, _ = sweep(t)
         dev.update(t)
         dev.servo_jp(Joints(start.T_mm + p.T_mm, start.R_deg + p.R_deg, start.B_deg + p.B_deg))
         dev.write(t)
         worst = max(worst, abs(dev.state.strain_mm))
-    assert dev.faults() == [] and worst < MAX_STRAIN_MM / 4, (dev.faults(), worst)
-    assert dev.feeder_summary()["regrips"] >= 2
+    return dev.faults(), worst, dev.feeder_summary()["regrips"]
 
 
 def test_pure_step_function_does_not_mutate_its_input():
