@@ -27,15 +27,27 @@ from telecath.experiments.soak import SoakConfig, run_soak  # noqa: E402
 from transport.flags import stderr_progress  # noqa: E402
 
 
+def _rt_flags(priority: int | None) -> tuple[str, ...]:
+    if priority is None:
+        return ()
+    if not 2 <= priority <= 99:
+        raise SystemExit(f"soak: --rt-priority must be 2..99, got {priority}")
+    return ("--rt-priority", str(priority), "--rt-io-priority", str(priority - 1))
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=30.0, help="run length after start-up (default 30)")
     parser.add_argument("--keep", metavar="DIR", help="keep the logs and the recording in DIR")
+    parser.add_argument("--rt-priority", type=int, metavar="N",
+                        help="run both sites' loops at SCHED_FIFO priority N and their Zenoh threads at N-1 (root), "
+                             "so other work on the box waits for them")
     args = parser.parse_args()
     duration = args.minutes * 60.0
     window = min(300.0, duration / 4)
     config = SoakConfig(duration_s=duration, warmup_s=min(60.0, duration / 6), window_s=window,
-                        sample_s=min(5.0, duration / 60))
+                        sample_s=min(5.0, duration / 60),
+                        site_flags=_rt_flags(args.rt_priority))
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="telecath-soak-"))
     work.mkdir(parents=True, exist_ok=True)
     with stderr_progress() as progress:
@@ -43,7 +55,7 @@ def main() -> int:
         report = run_soak(config, work, on_progress=lambda t: progress.update(task, completed=t))
         progress.update(task, completed=duration)
     result = report.to_dict()
-    print(f"soak {args.minutes:g} min, impairment {result['impairment']}, logs in {work}")
+    print(f"soak {args.minutes:g} min, impairment {result['impairment']}, site flags {result['site_flags']}, logs in {work}")
     print(f"{'process':<10} {'RSS end MB':>10} {'growth MB':>10}")
     for name, growth in result["rss_growth_mb"].items():
         print(f"{name:<10} {result['rss_mb_end'][name]:>10} {growth:>10}")

@@ -39,6 +39,7 @@ class SoakConfig:
     burst: str = "4"  # mean loss burst (Gilbert–Elliott)
     watchdog: str = "100ms"  # the follower's
     session: str = "soak"
+    site_flags: tuple[str, ...] = ()  # loop flags both sites get, e.g. ("--rt-priority",)
 
     def __post_init__(self) -> None:
         if not self.warmup_s + 2 * self.window_s <= self.duration_s:
@@ -89,6 +90,7 @@ class SoakReport:
         return {
             "duration_s": self.config.duration_s, "warmup_s": warm, "window_s": self.config.window_s,
             "impairment": {"delay": self.config.delay, "loss": self.config.loss, "burst": self.config.burst},
+            "site_flags": list(self.config.site_flags),
             "rss_growth_mb": {name: m.growth_mb(warm) for name, m in self.memory.items()},
             "rss_mb_end": {name: round(m.samples[-1][1] / 1e6, 1) if m.samples else None
                            for name, m in self.memory.items()},
@@ -107,7 +109,7 @@ def run_soak(config: SoakConfig, work_dir: Path, on_progress: Callable[[float], 
     """Run the soak; ``work_dir`` keeps the sites' logs and the recording."""
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     shared = ["--session", config.session, "--rate", f"{config.rate_hz:g}", "--delay", config.delay,
-              "--loss", config.loss, "--burst", config.burst]
+              "--loss", config.loss, "--burst", config.burst, *config.site_flags]
     observers: list[subprocess.Popen] = []
     with SitePair(work_dir, shared, endpoint) as sites:
         observer = None
