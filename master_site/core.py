@@ -7,13 +7,14 @@ the mode transitions that happened. The site (:mod:`master_site.site`) and the l
 
 Modes (``MasterMode``):
 
-* IDLE: not engaged yet. Pedal down with fresh feedback -> ENGAGING.
+* IDLE: not engaged yet. Pedal down with fresh feedback of a follower at rest (not ENGAGED) -> ENGAGING.
 * ENGAGING: the mapping is indexed to where the follower is (it never jumps) and engaged commands
   go out on a new epoch; the follower confirming that epoch -> ENGAGED.
 * ENGAGED: following. Pedal up (when it clutches every DOF) -> CLUTCH.
 * CLUTCH: the operator repositions the handle; pedal down -> ENGAGING.
 * FOLLOWER_HOLD: the follower held on our epoch (or never confirmed the engage). Leaving needs a
-  deliberate new engage: the pedal pressed again, or (simulated operator) ``auto_reengage_s`` later.
+  deliberate new engage: the pedal pressed again, or (simulated operator) ``auto_reengage_s`` later,
+  on feedback of a follower at rest.
 * FOLLOWER_LOST: no feedback for ``lost_after_s``; fresh feedback again -> FOLLOWER_HOLD.
 """
 
@@ -207,7 +208,7 @@ class MasterCore:
             return
         if mode in SENDING:
             self._sending_transitions(now, reading, rtt_s)
-        elif reading.pedal and fresh and self._may_engage(now):
+        elif reading.pedal and fresh and self._at_rest() and self._may_engage(now):
             go(now, MasterMode.ENGAGING, "pedal_pressed" if mode != MasterMode.FOLLOWER_HOLD else "reengage")
 
     def _sending_transitions(self, now: float, reading: MasterReading, rtt_s: float) -> None:
@@ -223,6 +224,15 @@ class MasterCore:
             go(now, MasterMode.ENGAGED, "follower_engaged")
         elif mode == MasterMode.ENGAGING and now - self.machine.since > cfg.engage_timeout_s + rtt_s:
             go(now, MasterMode.FOLLOWER_HOLD, "engage_timeout")
+
+    def _at_rest(self) -> bool:
+        """Out of IDLE or FOLLOWER_HOLD, an engage waits for feedback showing the follower standing
+        still (not ENGAGED), so it indexes where the follower is. Feedback of a follower still ENGAGED
+        can be content from before its HOLD that a healed link delivers late: indexing on it would
+        jump by what the follower moved since. (A clutch re-engages on live feedback, as before.)"""
+        if self.mode not in (MasterMode.IDLE, MasterMode.FOLLOWER_HOLD):
+            return True
+        return self.feedback is not None and self.feedback[0].mode != Mode.ENGAGED
 
     def _may_engage(self, now: float) -> bool:
         if self.mode != MasterMode.FOLLOWER_HOLD:

@@ -41,6 +41,30 @@ STILL_IN_HOLD = (0.05, 0.05, 0.05)  # "does not move in HOLD": mm, deg, deg
 POLL_S = 0.01  # between status queries: each one costs the site a JSON encode on its Zenoh thread
 
 
+def _fifo_permitted() -> bool:
+    """Whether this process may put a thread on SCHED_FIFO (root or CAP_SYS_NICE); probed on a
+    throwaway thread, so nothing here changes."""
+    permitted: list[bool] = []
+
+    def probe() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            permitted.append(True)
+        except (AttributeError, OSError):
+            permitted.append(False)
+
+    thread = threading.Thread(target=probe)
+    thread.start()
+    thread.join()
+    return permitted[0]
+
+
+# The spec's HOLD bound (watchdog + 50 ms) belongs to a follower the scheduler runs on time, as the
+# shipped units run it (deploy/README.md); at normal priority a busy 2-core box delays a tick by
+# tens of ms now and then (measured: HOLD 158 ms after a cut beside two busy loops).
+REALTIME_FOLLOWER = ("--rt-priority", "20") if _fifo_permitted() else ()
+
+
 def stopping_distance() -> tuple[float, float, float]:
     """How far the follower may travel after a HOLD that catches it moving, per DOF (mm, deg, deg).
 

@@ -12,6 +12,7 @@ from tests.conftest import SiteProcess
 from tests.faults._support import (
     ENCODER_COUNT,
     HOLD_SLACK_S,
+    REALTIME_FOLLOWER,
     STILL_IN_HOLD,
     WATCHDOG_S,
     Watch,
@@ -37,7 +38,8 @@ def test_a_stalled_master_holds_the_follower_within_the_watchdog_and_it_resumes_
     could miss it; measured 100.1-100.6 ms with other test runs loading the 2-core machine (load
     average 3-7; docs/faults.md)."""
     session = "masterstall"
-    follower = SiteProcess("follower", "--session", session, "--listen", endpoint, summary=tmp_path / "f.json")
+    follower = SiteProcess("follower", "--session", session, "--listen", endpoint, *REALTIME_FOLLOWER,
+                           summary=tmp_path / "f.json")
     master = z = watch = None
     try:
         follower.wait_ready()

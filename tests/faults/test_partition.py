@@ -17,6 +17,7 @@ from tests.conftest import SiteProcess
 from tests.faults._support import (
     ENCODER_COUNT,
     HOLD_SLACK_S,
+    REALTIME_FOLLOWER,
     STILL_IN_HOLD,
     WATCHDOG_S,
     Watch,
@@ -46,7 +47,7 @@ def test_a_partition_holds_the_follower_within_the_watchdog_and_after_the_heal_i
     try:
         relay.wait_ready()
         follower = SiteProcess("follower", "--session", session, "--mode", "client", "--connect", endpoint,
-                               summary=tmp_path / "f.json")
+                               *REALTIME_FOLLOWER, summary=tmp_path / "f.json")
         follower.wait_ready()
         master = SiteProcess("master", "--session", session, "--mode", "client", "--connect", endpoint,
                              "--operator", "sweep")

@@ -13,6 +13,7 @@ from tests.conftest import SiteProcess
 from tests.faults._support import (
     ENCODER_COUNT,
     HOLD_SLACK_S,
+    REALTIME_FOLLOWER,
     WATCHDOG_S,
     Watch,
     router,
@@ -40,7 +41,7 @@ def test_a_router_killed_and_restarted_holds_the_follower_and_motion_resumes_onl
     try:
         first.wait_ready()
         follower = SiteProcess("follower", "--session", session, "--mode", "client", "--connect", endpoint,
-                               summary=tmp_path / "f.json")
+                               *REALTIME_FOLLOWER, summary=tmp_path / "f.json")
         follower.wait_ready()
         master = SiteProcess("master", "--session", session, "--mode", "client", "--connect", endpoint,
                              "--operator", "sweep", summary=tmp_path / "m.json")

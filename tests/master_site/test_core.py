@@ -184,10 +184,27 @@ def test_silence_loses_the_follower_and_its_return_needs_a_new_engage():
     assert d.mode == MasterMode.ENGAGED and out.force == Forces.ZERO  # too old to render, not yet lost
     out = d.at(0.3)
     assert d.mode == MasterMode.FOLLOWER_LOST and not out.command.engaged
-    d.at(0.7, d.feedback())
+    d.at(0.7, d.feedback(mode=Mode.HOLD))
     assert d.mode == MasterMode.FOLLOWER_HOLD and d.events[-1].reason == "follower_back"
-    d.at(1.3, d.feedback())  # auto re-engage 0.5 s later, with a new epoch
+    d.at(1.3, d.feedback(mode=Mode.HOLD))  # auto re-engage 0.5 s later, with a new epoch
     assert d.mode == MasterMode.ENGAGING and d.core.engage_epoch == 2
+
+
+def test_after_a_loss_the_master_indexes_only_on_feedback_of_a_follower_at_rest():
+    """A healed partition delivers what the follower sent before its watchdog HOLD (ENGAGED, still
+    moving) with fresh arrival times; newer feedback may come late on a loaded link. Indexing on the
+    old content would engage 0.8 mm from where the follower holds."""
+    d = Driver(scale=Joints(1.0, 1.0, 1.0))
+    d.engaged()
+    d.at(0.3)
+    assert d.mode == MasterMode.FOLLOWER_LOST
+    d.at(1.3, d.feedback(Joints(0.2, 0, 0), Mode.ENGAGED, epoch=1))  # sent before the HOLD, arrives now
+    assert d.mode == MasterMode.FOLLOWER_HOLD
+    for k in range(1, 80):  # well past auto_reengage_s: more of the backlog, nothing newer
+        assert not d.at(1.3 + k * 0.01, d.feedback(Joints(0.2 + k * 0.01, 0, 0), Mode.ENGAGED, epoch=1)).command.engaged
+    assert d.mode == MasterMode.FOLLOWER_HOLD
+    out = d.at(2.11, d.feedback(Joints(1.0, 0, 0), Mode.HOLD, epoch=1))
+    assert d.mode == MasterMode.ENGAGING and out.command.setpoint == Joints(1.0, 0, 0)
 
 
 def test_sequence_numbers_increase_by_one():
