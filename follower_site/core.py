@@ -26,7 +26,7 @@ from follower_site.safety import CommandGate, SafetyConfig, Verdict
 from telecath.core.joints import DOF_NAMES, Forces, Joints
 from telecath.core.machine import ModeHooks, ModeMachine, Transition
 from telecath.core.messages import CouplingPacket, Feedback, MasterCommand, Mode, TrackerSample
-from telecath.core.status import HoldEvent, NamedJoints
+from telecath.core.status import FollowerEngage, HoldEvent, NamedJoints
 
 TRANSITIONS: dict[Mode, frozenset[Mode]] = {
     Mode.IDLE: frozenset({Mode.ENGAGED, Mode.HOLD, Mode.FAULT}),
@@ -43,7 +43,7 @@ MAX_PRESENCE = 64  # master liveliness tokens remembered (oldest forgotten first
 class FollowerCoreConfig:
     safety: SafetyConfig = SafetyConfig()
     alive_grace_s: float = 1.0  # a master that sent a valid command this recently counts as alive
-    hold_events_kept: int = 100  # the newest HOLD entries kept for the summary (all are counted)
+    hold_events_kept: int = 100  # the newest HOLD and engage entries kept for the summary (HOLDs all counted)
 
 
 class FollowerReading(msgspec.Struct, frozen=True):
@@ -108,6 +108,7 @@ class FollowerCore:
         self.hold_since: float | None = None
         self.hold_reason: str | None = None
         self.hold_events: deque[HoldEvent] = deque(maxlen=config.hold_events_kept)
+        self.engages: deque[FollowerEngage] = deque(maxlen=config.hold_events_kept)
         self.holds = 0
         self.faults: list[str] = []
         self.max_move_in_hold = Joints.ZERO
@@ -190,6 +191,8 @@ class FollowerCore:
             elif isinstance(verdict, Verdict):
                 if verdict is Verdict.ENGAGE:
                     self.machine.go(now, Mode.ENGAGED, f"engage:epoch {cmd.engage_epoch}")
+                    self.engages.append(FollowerEngage(now, cmd.engage_epoch, cmd.seq, NamedJoints.of(measured),
+                                                       NamedJoints.of(cmd.setpoint)))
                 setpoint, coupling_in = cmd.setpoint, cmd.coupling
                 self.applied_seq = cmd.seq
                 closed = cmd.control == "closed" and cmd.tip_target_cm is not None

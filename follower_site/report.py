@@ -35,6 +35,6 @@ def follower_summary(status: FollowerStatus, core: FollowerCore, device: Followe
     mechanism = device if isinstance(device, MechanismReporting) else None
     return FollowerSummary(
         **msgspec.structs.asdict(status), hold_events=list(core.hold_events),
-        max_move_in_hold=NamedJoints.of(core.max_move_in_hold),
+        engages=list(core.engages), max_move_in_hold=NamedJoints.of(core.max_move_in_hold),
         feeder_totals=FeederTotals(**mechanism.feeder_summary()) if mechanism is not None else None,
         catheter=catheter.summary() if catheter is not None else None, apply_times=apply_times)

@@ -190,6 +190,18 @@ class HoldEvent(msgspec.Struct):
     at: NamedJoints
 
 
+class FollowerEngage(msgspec.Struct):
+    """An engage the follower accepted: when (s, its clock), the epoch, the engaging command's seq,
+    where the follower stood and the command's setpoint (the jump it allowed is their difference,
+    within max_engage_jump)."""
+
+    t: float
+    epoch: int
+    command_seq: int
+    measured: NamedJoints
+    setpoint: NamedJoints
+
+
 class EngageEvent(msgspec.Struct):
     t: float
     event: str
@@ -215,6 +227,7 @@ class FollowerSummary(FollowerStatus, tag="follower"):
     """The follower's last status plus its run totals."""
 
     hold_events: list[HoldEvent] = []  # the newest ones (``holds`` counts them all)
+    engages: list[FollowerEngage] = []  # the newest ones (as many as hold_events keeps)
     max_move_in_hold: NamedJoints = NamedJoints()
     feeder_totals: FeederTotals | None = None
     catheter: dict[str, object] | None = None

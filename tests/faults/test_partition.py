@@ -64,7 +64,6 @@ def test_a_partition_holds_the_follower_within_the_watchdog_and_after_the_heal_i
             t_heal = sigcont(relay.pid)
         resumed = watch.event("follower", "ENGAGED", after=t_cut, epoch_above=epoch, timeout_s=5.0,
                               what="the follower engaged again after the heal")
-        first_engaged, first_command = watch.first_of_engage(resumed)
         healed = wait_status(z, session, "follower", lambda s: s.mode == "ENGAGED", 3.0, "ENGAGED in the status")
     finally:
         if watch is not None:
@@ -82,7 +81,8 @@ def test_a_partition_holds_the_follower_within_the_watchdog_and_after_the_heal_i
     print(f"\npartition (router SIGSTOP): follower HOLD ({holds[0].reason if holds else '-'}) "
           f"{(holds[0].t - t_cut) * 1e3 if holds else float('nan'):.1f} ms after the cut; re-engaged on epoch "
           f"{resumed.engage_epoch} {(resumed.t - t_heal) * 1e3:.0f} ms after the heal; moved {f.max_move_in_hold} "
-          f"in HOLD; dropped {healed.dropped}; {watch.describe()}")
+          f"in HOLD; dropped {healed.dropped}; {watch.describe()}; engages {f.engages}; first commands seen "
+          f"{watch.first_commands}")
 
     assert len(holds) == 1 and f.holds == 1, f.hold_events
     hold = holds[0]
@@ -96,9 +96,13 @@ def test_a_partition_holds_the_follower_within_the_watchdog_and_after_the_heal_i
 
     # after the heal: a new engage, from HOLD, where the follower held, never an old epoch
     assert resumed.from_mode == "HOLD" and resumed.engage_epoch > epoch and resumed.t > t_heal, resumed
+    # (from the follower's own record: an observer on a loaded box can miss the engage's first samples)
     at = (hold.at.T_mm, hold.at.R_deg, hold.at.B_deg)
-    assert within(first_engaged.measured, at, ENCODER_COUNT), (first_engaged.measured, at)
-    assert within(first_command.setpoint.as_tuple(), at, ENCODER_COUNT), (first_command.setpoint, at)
+    engage = next(e for e in f.engages if e.epoch == resumed.engage_epoch)
+    measured, setpoint = (engage.measured.T_mm, engage.measured.R_deg, engage.measured.B_deg), \
+        (engage.setpoint.T_mm, engage.setpoint.R_deg, engage.setpoint.B_deg)
+    assert within(measured, at, ENCODER_COUNT), (engage, at)
+    assert within(setpoint, at, ENCODER_COUNT), (engage, at)
     assert healed.bound_session_id == engaged.bound_session_id and healed.engage_epoch == resumed.engage_epoch
     # what the router held back arrived after the heal, and was refused as stale
     assert healed.dropped.get("stale", 0) > 0, healed.dropped
