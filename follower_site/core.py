@@ -200,6 +200,11 @@ class FollowerCore:
         return setpoint, coupling_in
 
     @property
+    def tip_target(self) -> tuple[float, float, float] | None:
+        """The tip target (world cm) of the last applied closed-loop command; None: following joints."""
+        return self._tip_target
+
+    @property
     def control(self) -> str:
         """open | closed | fallback | lost | waiting: how the follower tracks now (docs/closed_loop.md)."""
         if self.tip_control is None or self._tip_target is None:

@@ -25,6 +25,7 @@ from rich.table import Table
 
 from sim.scripted import MOTIONS, motion_by_name
 from telecath.cli.loop_flags import add_demo_loop_arguments, demo_loop_argv
+from telecath.cli.site import add_control_arguments, control_argv, tracker_config_from_args
 from telecath.core.errors import UserError
 from telecath.core.status import (AnyStatus, FollowerStatus, FollowerSummary, LoopStatus, MasterStatus, MasterSummary,
                                   RttStatus, load_summary)
@@ -43,7 +44,7 @@ from transport.flags import (
 )
 from transport.ports import free_tcp_port
 
-FAULT_KINDS = ("kill-master", "kill-follower", "freeze-master")
+FAULT_KINDS = ("kill-master", "kill-follower", "freeze-master", "stop-tracker")
 _FAULT = re.compile(r"^(?P<kind>[a-z-]+)@(?P<at>.+)$")
 
 
@@ -72,6 +73,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fault", action="append", default=[], metavar="KIND@TIME",
                         help=f"inject a process fault: {', '.join(FAULT_KINDS)} (e.g. kill-master@3s)")
     parser.add_argument("--operator", default="sweep", choices=sorted(MOTIONS), help="scripted operator (default sweep)")
+    parser.add_argument("--rate-limit", action="store_true",
+                        help="the master limits its setpoints' rate to the follower's speed limits (telecath master "
+                             "--rate-limit), with either --boards")
     parser.add_argument("--watchdog", default="100ms", metavar="DURATION", help="follower watchdog (default 100ms)")
     parser.add_argument("--stroke-mm", metavar="MM", help="follower feeder cart stroke (default 102.8 mm)")
     parser.add_argument("--port", type=int, help="follower listen port on 127.0.0.1 (default: a free one)")
@@ -92,6 +96,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--wall-position", metavar="MM", help="--wall: the wall's follower T (default 10 mm)")
     add_rate_argument(parser)
     add_demo_loop_arguments(parser)
+    add_control_arguments(parser)
     add_impairment_arguments(parser)
 
 
@@ -110,6 +115,9 @@ def run(args: argparse.Namespace) -> int:
         if fault.at_s >= duration:
             raise UserError(f"--fault: {fault.kind}@{fault.at_s:g}s is not before the end (--duration {duration:g}s)")
     wall_argv = _wall_argv(args)
+    tracker_config_from_args(args)  # --control and the tracker flags, checked before a site starts
+    if any(f.kind == "stop-tracker" for f in faults) and args.control != "closed":
+        raise UserError("--fault stop-tracker: needs --control closed (the tracker runs only then)")
     port = args.port or free_tcp_port()
     if not 0 < port < 65536:
         raise UserError(f"--port: {port} is not a TCP port")
@@ -132,10 +140,12 @@ def run(args: argparse.Namespace) -> int:
         try:
             sites.start_follower("--watchdog", args.watchdog, "--summary", str(log_dir / "follower.json"),
                                  *(["--stroke-mm", args.stroke_mm] if args.stroke_mm else []), *loop_argv["follower"],
-                                 *wall_argv,
+                                 *wall_argv, *control_argv(args, "follower"),
                                  *(boards.site_flags("follower") if boards else []))
             sites.start_master("--duration", str(duration), "--operator", args.operator,
                                "--summary", str(log_dir / "master.json"), *loop_argv["master"],
+                               *(["--rate-limit"] if args.rate_limit else []),
+                               *control_argv(args, "master"),
                                *(boards.site_flags("master") if boards else []))
             if view_port is not None:
                 view = _start_view(session, view_port, log_dir, ["--config", str(secure.config("observer"))]
@@ -171,8 +181,10 @@ class _EmulatedBoards:
     def __init__(self, log_dir: Path, args: argparse.Namespace):
         self.log_dir = log_dir
         self.ports = {board: str(log_dir / f"{board}.tty") for board in ("follower", "master")}
-        self.extra = {"follower": ["--stroke-mm", args.stroke_mm] if args.stroke_mm else [],
-                      "master": ["--operator", args.operator]}
+        # the sites' --rt-priority: a real board's timer is never descheduled, an emulator's process is
+        rt = ["--rt-priority", str(args.rt_priority)] if args.rt_priority is not None else []
+        self.extra = {"follower": [*(["--stroke-mm", args.stroke_mm] if args.stroke_mm else []), *rt],
+                      "master": ["--operator", args.operator, *rt]}
         self.children: list[SiteChild] = []
 
     def site_flags(self, site: str) -> list[str]:
@@ -300,7 +312,9 @@ def _start_view(session: str, port: int, log_dir: Path, link: list[str]) -> Site
 def _inject(fault: Fault, sites: SitePair) -> float:
     target = sites.master if fault.kind.endswith("master") else sites.follower
     t = time.monotonic()
-    if fault.kind.startswith("kill"):
+    if fault.kind == "stop-tracker":  # the follower's tracker goes silent (telecath/cli/site.py)
+        sites.follower.proc.send_signal(signal.SIGUSR1)
+    elif fault.kind.startswith("kill"):
         target.proc.send_signal(signal.SIGKILL)
     else:
         target.proc.send_signal(signal.SIGSTOP)
@@ -329,8 +343,9 @@ def _site_block(s: MasterStatus | FollowerStatus | None) -> dict:
 
 
 def _hold_latency_ms(follower: FollowerSummary | None, t_fault: dict) -> float | None:
-    """From a kill or freeze of the master to the follower's next HOLD (ms), if both happened."""
-    t_kill = t_fault.get("kill-master") or t_fault.get("freeze-master")
+    """From a kill or freeze of the master (or the tracker's stop) to the follower's next HOLD (ms), if both
+    happened."""
+    t_kill = t_fault.get("kill-master") or t_fault.get("freeze-master") or t_fault.get("stop-tracker")
     if t_kill is None or follower is None:
         return None
     after = [e.t for e in follower.hold_events if e.t >= t_kill]
@@ -379,10 +394,33 @@ def _summarize(log_dir: Path, last_status: dict[str, AnyStatus], t_fault: dict, 
         "hold_latency_ms": _hold_latency_ms(f_summary, t_fault),
         "max_move_in_hold": f_summary.max_move_in_hold if f_summary is not None else None,
         "dropped": dropped,
+        "control": _control_block(follower),
         "serial": {name: s.device_link for name, s in (("master", master), ("follower", follower))
                    if s is not None and s.device_link is not None},
         "logs": str(log_dir),
     })
+
+
+def _control_block(follower: FollowerStatus | None) -> dict:
+    """The follower's control mode and, closed loop, its tracker's health and the controller's fallbacks."""
+    if follower is None:
+        return {"mode": None}
+    block: dict = {"mode": follower.control}
+    if follower.tracker is not None:
+        block["tracker"] = follower.tracker
+    if follower.tip_control is not None:
+        block["tip_control"] = follower.tip_control
+    return block
+
+
+def _control_row(control: dict) -> str:
+    tracker, tip = control.get("tracker"), control.get("tip_control")
+    if tracker is None or tip is None:
+        return str(control["mode"])
+    return (f"{control['mode']} ({tip['state']}): tracker {tracker['source']} {tracker['measured_rate_hz']:g} Hz, "
+            f"last sample {tracker['age_ms']} ms old, {tracker['dropped']} of {tracker['samples']} lost; "
+            f"{tip['fallbacks']} open-loop fallbacks, {tip['tracker_lost']} tracker_lost HOLDs; "
+            f"|target - tracked tip| {tip['error_cm']} cm")
 
 
 def _newtons(value) -> str:
@@ -418,6 +456,7 @@ def _print_human(summary: dict) -> None:
         reason = summary["hold_events"][-1]["reason"]
         mode += f" ({reason}{': the master finished' if reason == 'master_gone' and not summary['faults'] else ''})"
     table.add_row("follower mode", mode)
+    table.add_row("control", _control_row(summary["control"]))
     if summary["hold_latency_ms"] is not None:
         table.add_row("HOLD latency", f"{summary['hold_latency_ms']} ms after the fault")
     table.add_row("dropped", json.dumps(summary["dropped"]) or "none")

@@ -22,7 +22,7 @@ from telecath.core.joints import JointLimits, Joints
 from telecath.cli.loop_flags import add_loop_arguments, tuning_from_args
 from telecath.core.loop import LoopTuning, StopFlag, set_loop_tuning, tuned_loop_thread
 from telecath.core.status import encode_json
-from telecath.core.units import parse_duration
+from telecath.core.units import parse_duration, parse_fraction, parse_positive_float
 from transport.flags import (
     add_impairment_arguments,
     add_rate_argument,
@@ -35,6 +35,11 @@ from transport.runtime import SiteRuntime
 from transport.session import add_transport_arguments, transport_from_args
 
 SITE_SWITCH_INTERVAL_S = 0.0005
+CONTROL_MODES = ("open", "closed")
+# --tracker-* flag -> (default, TrackerConfig field): the simulated tracker of --control closed (sim/tracker.py)
+TRACKER_FLAGS = {"--tracker-rate": ("40", "rate_hz"), "--tracker-latency": ("20ms", "latency_s"),
+                 "--tracker-noise": ("0.5", "noise_mm"), "--tracker-dropout": ("0", "dropout")}
+NEVER_S = 1e9  # the end of an outage window without one: the tracker does not come back
 
 
 def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
@@ -74,10 +79,96 @@ def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
 
         mechanism_device.add_arguments(parser)
         catheter_sim.add_arguments(parser)
+    add_control_arguments(parser, tracker=name == "follower")
     add_loop_arguments(parser)
     add_transport_arguments(parser)
     add_impairment_arguments(parser)
     haptic_setup.add_site_arguments(parser, name)
+
+
+def add_control_arguments(parser: argparse.ArgumentParser, tracker: bool = True) -> None:
+    """``--control open|closed`` and, where the tracker runs (the follower, the demo), its flags."""
+    g = parser.add_argument_group("closed-loop tip tracking (docs/closed_loop.md)")
+    g.add_argument("--control", default="open", metavar="{open,closed}",
+                   help="open (default): the follower follows joint setpoints; closed: the master sends tip targets "
+                        "and the follower tracks them from its tip tracker (both sites need the same)")
+    if not tracker:
+        return
+    g.add_argument("--tracker-rate", metavar="HZ", help="--control closed: the simulated tracker's rate, 40-250 Hz "
+                                                        "(default 40: NDI Aurora)")
+    g.add_argument("--tracker-latency", metavar="DURATION", help="--control closed: from a measurement to its "
+                                                                 "delivery (default 20ms)")
+    g.add_argument("--tracker-noise", metavar="MM", help="--control closed: Gaussian noise per axis, 0-20 mm "
+                                                         "(default 0.5)")
+    g.add_argument("--tracker-dropout", metavar="P", help="--control closed: chance a sample is lost, e.g. 5%% or "
+                                                          "0.05 (default 0)")
+    g.add_argument("--tracker-outage", action="append", default=[], metavar="START[,END]",
+                   help="--control closed: the tracker delivers nothing from START to END after the follower starts "
+                        "(no END: it never comes back; the follower falls back to open loop, then HOLDs "
+                        "tracker_lost); repeatable. SIGUSR1 to the follower stops it for good")
+
+
+def control_from_args(args: argparse.Namespace) -> str:
+    if args.control not in CONTROL_MODES:
+        raise UserError(f"--control: expected open or closed, got {args.control!r}")
+    return args.control
+
+
+def tracker_config_from_args(args: argparse.Namespace, start_s: float = 0.0):
+    """The simulated tracker of ``--control closed`` (sim.tracker.TrackerConfig, outage windows shifted
+    to start at ``start_s`` on the follower's clock); None with ``--control open`` (UserError if a
+    tracker flag was given then)."""
+    given = [flag for flag in (*TRACKER_FLAGS, "--tracker-outage") if getattr(args, _dest(flag), None)]
+    if control_from_args(args) == "open":
+        if given:
+            raise UserError(f"{given[0]}: needs --control closed")
+        return None
+    value = {flag: getattr(args, _dest(flag)) or default for flag, (default, _) in TRACKER_FLAGS.items()}
+    outages = tuple(_outage(text, start_s) for text in args.tracker_outage)
+    # start-up: the tracker model loads only for --control closed
+    from sim.tracker import TrackerConfig, TrackerConfigError
+
+    fields = {"rate_hz": parse_positive_float(value["--tracker-rate"], "--tracker-rate"),
+              "latency_s": parse_duration(value["--tracker-latency"], "--tracker-latency"),
+              "noise_mm": parse_positive_float(value["--tracker-noise"], "--tracker-noise", strict=False),
+              "dropout": parse_fraction(value["--tracker-dropout"], "--tracker-dropout")}
+    try:
+        return TrackerConfig(**fields, outages=outages, seed=getattr(args, "seed", 0) or 0)
+    except TrackerConfigError as exc:
+        field = str(exc).removeprefix("tracker ").partition(":")[0]
+        flag = next((f for f, (_, name) in TRACKER_FLAGS.items() if name == field), "--tracker-outage")
+        shown = f"{fields['latency_s'] * 1e3:g} ms" if field == "latency_s" else repr(value.get(flag))
+        raise UserError(f"{flag}: {_TRACKER_RANGES.get(field, exc)}, got {shown}") from None
+
+
+_TRACKER_RANGES = {"rate_hz": "must be 40 to 250 Hz", "latency_s": "must be below 1 s", "noise_mm": "must be 0 to 20 mm",
+                   "dropout": "must be below 100%"}
+
+
+def _dest(flag: str) -> str:
+    return flag.removeprefix("--").replace("-", "_")
+
+
+def _outage(text: str, start_s: float) -> tuple[float, float]:
+    begin, _, end = text.partition(",")
+    t0 = parse_duration(begin.strip(), "--tracker-outage")
+    t1 = parse_duration(end.strip(), "--tracker-outage") if end.strip() else NEVER_S
+    if t1 <= t0:
+        raise UserError(f"--tracker-outage: END must be after START, got {text!r}")
+    return (start_s + t0, start_s + t1)
+
+
+def control_argv(args: argparse.Namespace, site: str) -> list[str]:
+    """The control flags to pass to a site process (``telecath demo``): --control for both, the
+    tracker's for the follower."""
+    argv = ["--control", args.control]
+    if site == "follower":
+        for flag in TRACKER_FLAGS:
+            if getattr(args, _dest(flag), None):
+                argv += [flag, getattr(args, _dest(flag))]
+        for window in args.tracker_outage:
+            argv += ["--tracker-outage", window]
+    return argv
 
 
 def _parse_scale(text: str, flag: str = "--scale"):
@@ -145,7 +236,8 @@ def _run_site(args: argparse.Namespace, site: str, session: str, rate: float, du
         from master_site.sim_device import ScriptedMasterDevice
         from master_site.site import MasterConfig, MasterSite
 
-        config = MasterConfig(core=MasterCoreConfig(rate_hz=rate, scale=_parse_scale(args.scale)),
+        config = MasterConfig(core=MasterCoreConfig(rate_hz=rate, scale=_parse_scale(args.scale),
+                                                    **_master_control(control_from_args(args))),
                               record_step_times=args.record_steps)
         device = ScriptedMasterDevice(_master_motion(args))
         config, device = haptic_setup.master_parts(args, config, device)
@@ -164,21 +256,25 @@ def _run_site(args: argparse.Namespace, site: str, session: str, rate: float, du
             raise UserError("--watchdog: must be > 0")
         max_age = parse_duration(args.max_age, "--max-age") if args.max_age else watchdog
         safety = SafetyConfig(watchdog_s=watchdog, max_age_s=max_age, limits=serial_device.serial_limits(args))
+        _check_follower_control(args)  # before the feeder homes
         config = FollowerConfig(rate_hz=rate, core=FollowerCoreConfig(safety=safety),
                                 record_apply_times=args.record_apply)
         device = haptic_setup.follower_device(args, safety.limits)
         device = mechanism_device.device_from_args(args, safety.limits, device)  # homes the feeder
         device = serial_device.device_from_args(args, safety.limits, device)  # --follower-device serial:PATH, homed
         haptics = haptic_setup.follower_haptics(args, device, rate)
+        catheter = haptic_setup.follower_catheter(args, device)
         runtime = SiteRuntime("follower", session, transport, profile)
-        node = FollowerSite(runtime, device, config, haptics=haptics,
-                            catheter=haptic_setup.follower_catheter(args, device))
+        node = FollowerSite(runtime, device, config, haptics=haptics, catheter=catheter,
+                            **_follower_control(args, runtime, catheter, safety.limits))
 
     viewer = _start_dashboard(session, transport) if args.dashboard and not args.headless else None
     stop = StopFlag()
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, stop.set)
         signal.signal(signal.SIGTERM, stop.set)
+        if getattr(node, "tracker_link", None) is not None:  # SIGUSR1: the tracker stops (demo --fault stop-tracker)
+            signal.signal(signal.SIGUSR1, lambda *_: node.stop_tracker())
     try:
         # this (main) thread runs the loop: pinned / SCHED_FIFO before 'ready', so a refusal stops the start
         with tuned_loop_thread(tuning):
@@ -206,6 +302,46 @@ def _run_site(args: argparse.Namespace, site: str, session: str, rate: float, du
     if args.json:
         print(payload.decode())
     return 0
+
+
+def _master_control(control: str) -> dict:
+    """MasterCoreConfig fields of ``--control``: closed sends the tip target of each setpoint too."""
+    if control == "open":
+        return {}
+    from telecath.experiments.closed_loop import tip_space
+
+    return {"control": "closed", "tip_space": tip_space()}
+
+
+NEEDS_CATHETER = "--control closed: the simulated tracker needs the catheter model (--tip-rate > 0)"
+
+
+def _check_follower_control(args: argparse.Namespace) -> None:
+    """UserError for bad --control/--tracker-* flags, or closed control without a catheter model."""
+    if tracker_config_from_args(args) is not None and parse_positive_float(args.tip_rate, "--tip-rate",
+                                                                           strict=False) == 0:
+        raise UserError(NEEDS_CATHETER)
+
+
+def _follower_control(args: argparse.Namespace, runtime, catheter, limits) -> dict:
+    """FollowerSite's tip controller and tracker for ``--control closed`` (none for open).
+
+    The controller is the one the lockstep experiments run (telecath.experiments.closed_loop): its
+    model is the bare catheter's tip map (it does not know a --marker-g marker), the shipped knob
+    model and this follower's --shaft-play-t/-r; the simulated tracker samples the catheter's tip."""
+    tracker = tracker_config_from_args(args, start_s=runtime.clock())
+    if tracker is None:
+        return {}
+    if catheter is None:
+        raise UserError(NEEDS_CATHETER)
+    from sim.tracker import SimulatedTracker
+    from telecath.experiments.closed_loop import ClosedLoopSettings, tip_controller
+
+    controller = tip_controller(ClosedLoopSettings(tracker=tracker), limits,
+                                parse_positive_float(args.shaft_play_t, "--shaft-play-t", strict=False),
+                                parse_positive_float(args.shaft_play_r, "--shaft-play-r", strict=False),
+                                parse_positive_float(args.marker_g, "--marker-g", strict=False))
+    return {"tip_control": controller, "tracker": SimulatedTracker(tracker)}
 
 
 def _start_dashboard(session: str, transport):

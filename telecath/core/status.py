@@ -110,6 +110,41 @@ class TipStatus(msgspec.Struct):
     rod_error: str | None = None
 
 
+class TrackerStatus(msgspec.Struct):
+    """The follower's tip tracker (follower_site/tracker_link.py; sim/tracker.py or a device bridge):
+    its settings, what it sampled, lost and delivered, and how fresh it is. Times on the follower's clock."""
+
+    source: str = ""
+    rate_hz: float | None = None  # configured (None: a bridge that does not say)
+    latency_ms: float | None = None
+    noise_mm: float | None = None
+    samples: int = 0  # taken, the lost ones included (a lost sample still takes its seq)
+    delivered: int = 0
+    dropped: int = 0  # dropouts and outage windows
+    published: int = 0  # on telecath/<s>/tracker/tip
+    measured_rate_hz: float = 0.0  # samples delivered over the last second
+    age_ms: float | None = None  # now - t_measured of the newest sample (None: none yet)
+    alive: bool = False  # its liveliness token (telecath/<s>/tracker/alive/<id>) is declared: a fresh sample
+
+
+class TipControlStatus(msgspec.Struct):
+    """The follower's closed-loop tip controller (follower_site/tip_control.py, docs/closed_loop.md).
+
+    ``state``: closed (tracking from fresh samples), fallback (open loop on the model, no fresh sample),
+    lost (fallback too long: the follower HOLDs ``tracker_lost``), waiting (no sample yet), open (no
+    closed-loop command being followed)."""
+
+    state: str = "open"
+    tip_target_cm: tuple[float, float, float] | None = None  # of the last closed-loop command applied
+    error_cm: float | None = None  # |target - the newest tracker sample| (noisy, one latency old)
+    fallbacks: int = 0  # times it fell back to open loop (closed -> fallback)
+    tracker_lost: int = 0  # HOLDs for tracker_lost
+    fallback_s: float | None = None  # how long the current fallback has lasted
+    samples_used: int = 0
+    samples_rejected: int = 0
+    bias_cm: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the estimated model error
+
+
 class SerialLinkStatus(msgspec.Struct):
     """A site's serial link to its board (transport/serial/port.py, docs/serial.md): what came and
     went, what the decoder threw away and why, how often the port was lost and found again."""
@@ -169,6 +204,9 @@ class FollowerStatus(SiteStatus, tag="follower"):
     dropped: dict[str, int] = {}  # command drop reason -> count (follower_site/safety.py)
     accepted: int = 0
     tracking_error_rms: dict[str, float | None] = {}  # per DOF name, interface units
+    control: str = "open"  # --control: open (joint setpoints) or closed (tip targets, tracker feedback)
+    tracker: TrackerStatus | None = None  # with --control closed
+    tip_control: TipControlStatus | None = None  # with --control closed
 
 
 class MasterStatus(SiteStatus, tag="master"):

@@ -111,6 +111,11 @@ class DashboardModel:
         old_faults = set(getattr(previous, "faults", ()) or ())
         for fault in sorted(set(getattr(status, "faults", ()) or ()) - old_faults):
             self._alert(now, "error", f"{site}: fault {fault}")
+        old_control, new_control = _control_state(previous), _control_state(status)
+        if previous is not None and new_control != old_control and new_control is not None:
+            level = "error" if new_control in ("fallback", "lost") else "info"
+            self._alert(now, level, f"{site}: tip control {old_control or '—'} → {new_control}"
+                                    f"{' (open loop: no fresh tracker sample)' if new_control == 'fallback' else ''}")
         old_alarms = set(getattr(previous, "alarms", ()) or ())
         for alarm in sorted(set(getattr(status, "alarms", ()) or ()) - old_alarms):
             self._alert(now, "error", f"{site}: ALARM {alarm}")
@@ -217,7 +222,25 @@ def _site_rows(status: AnyStatus) -> list[tuple[str, str]]:
         f = status.feeder
         rows.append(("feeder", f"phase {f.phase}  cart_gripper {f.cart_gripper}  forward_gripper {f.forward_gripper}"
                                f"  cart {_fmt(f.cart_mm, ' mm', 1)}"))
+    rows += _control_rows(status)
     return rows
+
+
+def _control_state(status: AnyStatus | None) -> str | None:
+    """The follower's closed-loop state (closed, fallback, lost, waiting, open), None without one."""
+    tip_control = getattr(status, "tip_control", None)
+    return tip_control.state if tip_control is not None else None
+
+
+def _control_rows(status) -> list[tuple[str, str]]:
+    """--control and, closed loop, the controller's state and the tracker's health."""
+    if status.tip_control is None or status.tracker is None:
+        return [("control", status.control)]
+    c, t = status.tip_control, status.tracker
+    return [("control", f"{status.control} ({c.state})  fallbacks {c.fallbacks}  tracker_lost {c.tracker_lost}"
+                        f"  |target−tracked| {_fmt(c.error_cm, ' cm', 2)}"),
+            ("tracker", f"{'alive' if t.alive else 'SILENT'}  {_fmt(t.measured_rate_hz, ' Hz', 0)}  age "
+                        f"{_fmt(t.age_ms, ' ms', 0)}  lost {t.dropped}/{t.samples}  {t.source}")]
 
 
 def _link_panel(snapshot: Snapshot, width: int):

@@ -79,8 +79,9 @@ def test_the_acl_lets_each_identity_write_only_its_roles_keys(deployment):
     assert ("liveliness_token", "telecath/lab1/master/alive/*") in master
     assert all(key.startswith("telecath/lab1/master/") for _, key in master)
     follower = granted_writes(acl, "follower.lab1")
-    assert ("put", "telecath/lab1/tracker/tip") in follower  # the tracker at the follower's bedside
-    assert all(key.startswith("telecath/lab1/follower/") for _, key in follower - {("put", "telecath/lab1/tracker/tip")})
+    tracker = {("put", "telecath/lab1/tracker/tip"), ("liveliness_token", "telecath/lab1/tracker/alive/*")}
+    assert tracker <= follower  # the tracker at the follower's bedside: its samples and its liveliness
+    assert all(key.startswith("telecath/lab1/follower/") for _, key in follower - tracker)
     assert all("/tracker/" not in key for _, key in master)
     assert all("/lab2/" in key for _, key in granted_writes(acl, "master.lab2"))
     assert granted_writes(acl, "master.lab3") == set()  # not a subject at all

@@ -49,9 +49,11 @@ SITE_STREAMS: dict[str, tuple[str, ...]] = {
     "master": ("command", "heartbeat", "event"),
     "follower": ("feedback", "heartbeat", "state", "tip", "shape", "event"),
 }
-# Keys outside a site's own chunk: the tip tracker (``telecath/<s>/tracker/tip``, keys.tracker_key) is
-# written by the follower's identity, the site (or a device bridge beside it) at the patient's bedside.
-EXTRA_GRANTS: tuple[KeyGrant, ...] = (KeyGrant(f"{keys.TRACKER}/tip", PUBLICATION, "follower"),)
+# Keys outside a site's own chunk: the tip tracker (``telecath/<s>/tracker/tip``, keys.tracker_key) and its
+# liveliness token (``tracker/alive/<follower id>``) are written by the follower's identity, the site (or a
+# device bridge beside it) at the patient's bedside.
+EXTRA_GRANTS: tuple[KeyGrant, ...] = (KeyGrant(f"{keys.TRACKER}/tip", PUBLICATION, "follower"),
+                                      KeyGrant(f"{keys.TRACKER}/alive/*", LIVELINESS, "follower"))
 KEY_SPACE: tuple[KeyGrant, ...] = (*(g for site in SITE_ROLES for g in _site_keys(site, SITE_STREAMS[site])),
                                    *EXTRA_GRANTS)
 
