@@ -108,6 +108,9 @@ class TipStatus(msgspec.Struct):
     contact_force_n: tuple[float, float, float] | None = None  # the wall's force on the tip, world frame (N)
     rod_realtime_factor: float | None = None
     rod_error: str | None = None
+    rod_weight: float = 0.0  # the rod's share of the tip load (0: the tip map; ramps on a hand-over)
+    rod_substeps: int = 0  # rod steps that converged only in shorter substeps (a snap-through)
+    rod_failures: int = 0  # rod steps that did not converge even so (the tip map stood in)
 
 
 class TrackerStatus(msgspec.Struct):

@@ -278,6 +278,49 @@ def _link_panel(snapshot: Snapshot, width: int):
     return Panel(Group(table, rows), title="link", border_style="blue")
 
 
+def _ratio(felt: float | None, sensed: float | None) -> str:
+    """felt / sensed, '—' where either is missing or the sensed force is too small to divide by."""
+    if felt is None or sensed is None or abs(sensed) < 1e-3:
+        return "—"
+    return f"{felt / sensed:.2f}"
+
+
+def force_rows(follower, master) -> list[tuple[str, str]]:
+    """Felt (the master's rendered force) against sensed (the follower's load cell and torque
+    estimates) per DOF, and the wall's force on the catheter tip with the model it came from."""
+    sensed = follower.force
+    felt = master.force if master is not None else None
+    rows = []
+    for label, name, unit, digits in (("feeder T", "T_n", "N", 3), ("handler R", "R_mnm", "mN·m", 2),
+                                      ("knob B", "B_mnm", "mN·m", 2)):
+        s, f = getattr(sensed, name), None if felt is None else getattr(felt, name)
+        rows.append((label, f"sensed {_fmt(s, ' ' + unit, digits)}  felt {_fmt(f, ' ' + unit, digits)}"
+                            f"  felt/sensed {_ratio(f, s)}"))
+    tip = follower.tip
+    if tip is None or tip.contact_force_n is None:
+        rows.append(("tip", "no contact model"))
+        return rows
+    wall = math.sqrt(sum(v * v for v in tip.contact_force_n))
+    rows.append(("tip wall", f"|F| {wall:.3f} N  felt/|F| {_ratio(None if felt is None else abs(felt.T_n), wall)}"
+                             f"  ({', '.join(f'{v:.2f}' for v in tip.contact_force_n)}) N"))
+    model = f"{tip.source} (rod weight {tip.rod_weight:.2f})  fallbacks {tip.fallbacks}  substeps {tip.rod_substeps}"
+    if tip.rod_realtime_factor is not None:
+        model += f"  rod {tip.rod_realtime_factor:.2f}× real time"
+    if tip.rod_error:
+        model += f"  error: {tip.rod_error}"
+    rows.append(("tip model", model))
+    return rows
+
+
+def _force_panel(snapshot: Snapshot):
+    rows = Table.grid(padding=(0, 1))
+    rows.add_column(style="dim", no_wrap=True)
+    rows.add_column(overflow="fold")
+    for label, text in force_rows(snapshot.status["follower"], snapshot.status.get("master")):
+        rows.add_row(label, text)
+    return Panel(rows, title="force: felt (master) vs sensed (follower)", border_style="blue")
+
+
 def _alerts_panel(snapshot: Snapshot, lines: int):
     text = Text()
     style = {"info": "cyan", "warn": "yellow", "error": "bold red"}
@@ -308,7 +351,8 @@ def render(snapshot: Snapshot, width: int = 120):
         sites.add_column(ratio=1)
         sites.add_column(ratio=1)
         sites.add_row(*panels)
-    return Group(header, sites, _link_panel(snapshot, width), _alerts_panel(snapshot, 4 if narrow else 6))
+    force = [_force_panel(snapshot)] if "follower" in snapshot.status else []
+    return Group(header, sites, *force, _link_panel(snapshot, width), _alerts_panel(snapshot, 4 if narrow else 6))
 
 
 # ----------------------------------------------------------------------------- running
