@@ -109,7 +109,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--control", choices=("open", "closed"), default="open",
                    help="open (default): the paper's joint mapping; closed: the master commands tip targets and the "
                         "follower tracks them from a simulated tracker, reported beside the same runs in open loop "
-                        "(needs --lockstep)")
+                        "(with --lockstep or over the real-time sites)")
     g.add_argument("--tracker-rate", type=float, default=40.0, metavar="HZ",
                    help="simulated tracker rate, 40-250 (default 40: NDI Aurora)")
     g.add_argument("--tracker-noise", type=float, default=0.5, metavar="MM", help="tracker noise per axis (default 0.5)")
@@ -242,8 +242,10 @@ def follower_speed_limits(device: str):
     return limits
 
 
-def run_scenario(args: argparse.Namespace, scenario, run_dir: Path, limits, on_progress=None) -> RunData:
-    """Start the sites, play ``scenario`` and collect the data (see the module docstring)."""
+def run_scenario(args: argparse.Namespace, scenario, run_dir: Path, limits, on_progress=None,
+                 control: str = "open") -> RunData:
+    """Start the sites, play ``scenario`` and collect the data (see the module docstring); ``control``
+    closed: both sites run ``--control closed``, the follower with the ``--tracker-*`` flags' tracker."""
     # zenoh stays out of the lockstep worker processes, which import this module
     from telecath.observe.recording import SessionRecorder
     from transport.session import TransportConfig, open_session
@@ -272,7 +274,7 @@ def run_scenario(args: argparse.Namespace, scenario, run_dir: Path, limits, on_p
                                  "--marker-g", f"{mocap_config.marker_g:g}",
                                  "--shaft-play-t", str(getattr(args, "shaft_play_t", DEFAULT_SHAFT_PLAY_T_MM)),
                                  "--shaft-play-r", str(getattr(args, "shaft_play_r", DEFAULT_SHAFT_PLAY_R_DEG)),
-                                 "--summary", str(run_dir / "follower.json"))
+                                 "--summary", str(run_dir / "follower.json"), *_control_argv(args, control, "follower"))
             z = open_session(TransportConfig(connect=(endpoint,)))
             recorder = SessionRecorder(z, session, run_dir / "recording.mcap").start()
             subs.append(z.declare_subscriber(keys.stream_key(session, "master", "command"), commands.on_sample))
@@ -282,7 +284,8 @@ def run_scenario(args: argparse.Namespace, scenario, run_dir: Path, limits, on_p
             start = tips.first_measured
             check_start(scenario, start)
             sites.start_master("--duration", f"{duration:g}", "--scenario", str(scenario_file),
-                               "--scenario-speed", speed, "--summary", str(run_dir / "master.json"))
+                               "--scenario-speed", speed, "--summary", str(run_dir / "master.json"),
+                               *_control_argv(args, control, "master"))
             sites.wait_master(duration, scenario.name, on_progress, grace_s=30.0, poll_s=0.25)
         finally:
             for sub in subs:
@@ -305,6 +308,17 @@ def run_scenario(args: argparse.Namespace, scenario, run_dir: Path, limits, on_p
                    wall_s=time.monotonic() - wall_start, recording=str(run_dir / "recording.mcap"),
                    recorder={"messages": recorder.message_count if recorder else 0,
                              "dropped": recorder.dropped if recorder else 0})
+
+
+def _control_argv(args: argparse.Namespace, control: str, site: str) -> list[str]:
+    """A site's --control flags for a real-time run (the follower's simulated tracker as --tracker-* say)."""
+    if control == "open":
+        return []
+    argv = ["--control", "closed"]
+    if site == "follower":
+        argv += ["--tracker-rate", f"{args.tracker_rate:g}", "--tracker-latency", f"{args.tracker_latency:g}ms",
+                 "--tracker-noise", f"{args.tracker_noise:g}", "--tracker-dropout", f"{args.tracker_dropout:g}"]
+    return argv
 
 
 def check_start(scenario, start: tuple[float, float, float]) -> None:
@@ -494,9 +508,6 @@ def _check_flags(args: argparse.Namespace) -> dict[str, float]:
     profile_from_args(args)
     if parse_duration(args.watchdog, "--watchdog") <= 0:
         raise UserError("--watchdog: must be > 0")
-    if args.control == "closed" and not args.lockstep:
-        raise UserError("--control closed: only with --lockstep for now (the real-time sites do not run the "
-                        "tracker yet; docs/closed_loop.md)")
     if args.jobs is not None:
         if not args.lockstep:
             raise UserError("--jobs: only with --lockstep (the real-time mode runs one scenario at a time)")
@@ -512,8 +523,10 @@ def _cell_name(cell: dict[str, str]) -> str:
     return "_".join(f"{key}-{value}".replace("%", "pct") for key, value in cell.items())
 
 
-def _run_realtime(args: argparse.Namespace, cells: list[dict[str, str]], scenarios, limits, out: Path) -> list[dict]:
-    """Every cell's scenarios one after the other over the two site processes (:func:`run_scenario`)."""
+def _run_realtime(args: argparse.Namespace, cells: list[dict[str, str]], scenarios, limits, out: Path,
+                  control: str = "open", runs: str = "runs") -> list[dict]:
+    """Every cell's scenarios one after the other over the two site processes (:func:`run_scenario`),
+    their files under ``out/runs``."""
     planned = [ScenarioMotion(s, limits).duration_s + SITE_START_S for s in scenarios] * len(cells)
     results = []
     with stderr_progress() as progress:
@@ -526,10 +539,11 @@ def _run_realtime(args: argparse.Namespace, cells: list[dict[str, str]], scenari
             for scenario in scenarios:
                 label = f"{scenario.name}" + (f" [{', '.join(f'{a}={b}' for a, b in cell.items())}]" if cell else "")
                 progress.update(task, description=label)
-                run_dir = out / "runs" / (f"{_cell_name(cell)}/{scenario.name}" if cell else scenario.name)
+                run_dir = out / runs / (f"{_cell_name(cell)}/{scenario.name}" if cell else scenario.name)
                 base = done
                 data = run_scenario(cargs, scenario, run_dir, limits,
-                                    on_progress=lambda e, b=base: progress.update(task, completed=b + e))
+                                    on_progress=lambda e, b=base: progress.update(task, completed=b + e),
+                                    control=control)
                 done += planned[k]
                 k += 1
                 progress.update(task, completed=done)
@@ -560,6 +574,11 @@ def _run_closed_loop(args, cells, scenarios, limits, shaft_play, out: Path):
     settings = ClosedLoopSettings(tracker=tracker_config(args.tracker_rate, args.tracker_latency / 1e3,
                                                          args.tracker_noise, args.tracker_dropout, args.seed))
     paced = [replace(s, speed_fraction=settings.speed_fraction) for s in scenarios]
+    if not args.lockstep:  # the two site processes, open then closed (runs/open, runs/closed)
+        open_results = _run_realtime(args, cells, paced, limits, out, "open", "runs/open")
+        closed_results = _run_realtime(args, cells, paced, limits, out, "closed", "runs/closed")
+        comparison = write_comparison(out, open_results, closed_results, settings, plots=not args.no_plots)
+        return closed_results, {"rows": comparison["rows"], "figures": comparison["figures"]}
     base = lockstep_jobs(args, cells, paced, limits, shaft_play)
     jobs = [replace(j, control=c, closed_loop=settings) for c in ("open", "closed") for j in base]
     both = _run_lockstep(jobs, cells * 2, paced, args.jobs or os.cpu_count() or 1)

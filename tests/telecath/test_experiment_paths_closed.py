@@ -62,10 +62,7 @@ def test_the_same_seed_gives_the_same_closed_loop_numbers(capsys, tmp_path, smal
     assert first == second
 
 
-def test_closed_loop_without_lockstep_is_a_one_line_error(capsys, small_scenario):
-    assert main(["experiment", "paths", "--control", "closed", "--scenario", str(small_scenario)]) != 0
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--control closed" in err[0] and "--lockstep" in err[0]
+# Without --lockstep the comparison runs over the real-time sites: tests/integration/test_closed_loop_paths.py
 
 
 @pytest.mark.parametrize("argv, message", [
