@@ -192,7 +192,8 @@ class FollowerSite:
         figures = controller.status()
         since = controller.fallback_since
         target = core.tip_target
-        error = None if target is None or last is None else round(math.dist(target, last.position_cm), 4)
+        fresh = target is not None and self.tracker_link.fresh(now)
+        error = round(math.dist(target, last.position_cm), 4) if fresh else None
         return TipControlStatus(
             state=core.control, tip_target_cm=target, error_cm=error, fallbacks=self.fallbacks,
             tracker_lost=self.tracker_lost, fallback_s=round(now - since, 3) if since is not None else None,

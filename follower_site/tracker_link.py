@@ -47,6 +47,7 @@ class TrackerLink:
         self.published = 0
         self.last: TrackerSample | None = None
         self.silenced = False
+        self.silenced_samples = 0  # delivered by the source after :meth:`silence`, thrown away
 
     def silence(self) -> None:
         """From now on the tracker delivers nothing (a pulled cable; ``telecath demo --fault stop-tracker``).
@@ -58,6 +59,7 @@ class TrackerLink:
             self.source.observe(now, tip_cm)
         samples = self.source.poll(now)
         if self.silenced:
+            self.silenced_samples += len(samples)
             return []
         for sample in samples:
             self._publisher.put(encode(sample))
@@ -87,7 +89,7 @@ class TrackerLink:
         return TrackerStatus(
             source=str(counts.get("source", "")), rate_hz=counts.get("rate_hz"), latency_ms=counts.get("latency_ms"),
             noise_mm=counts.get("noise_mm"), samples=int(counts.get("samples", self.published)),
-            delivered=int(counts.get("delivered", self.published)), dropped=int(counts.get("dropped", 0)),
+            delivered=self.published, dropped=int(counts.get("dropped", 0)) + self.silenced_samples,
             published=self.published, measured_rate_hz=float(recent),
             age_ms=round((now - self.last.t_measured) * 1e3, 1) if self.last is not None else None,
             alive=self._token is not None)

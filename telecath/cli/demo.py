@@ -348,7 +348,8 @@ def _hold_latency_ms(follower: FollowerSummary | None, t_fault: dict) -> float |
     t_kill = t_fault.get("kill-master") or t_fault.get("freeze-master") or t_fault.get("stop-tracker")
     if t_kill is None or follower is None:
         return None
-    after = [e.t for e in follower.hold_events if e.t >= t_kill]
+    tracker_only = "stop-tracker" in t_fault and t_kill == t_fault["stop-tracker"]  # its HOLD is tracker_lost
+    after = [e.t for e in follower.hold_events if e.t >= t_kill and (not tracker_only or e.reason == "tracker_lost")]
     return round((after[0] - t_kill) * 1e3, 2) if after else None
 
 

@@ -122,8 +122,8 @@ class TrackerStatus(msgspec.Struct):
     latency_ms: float | None = None
     noise_mm: float | None = None
     samples: int = 0  # taken, the lost ones included (a lost sample still takes its seq)
-    delivered: int = 0
-    dropped: int = 0  # dropouts and outage windows
+    delivered: int = 0  # to the controller (and published)
+    dropped: int = 0  # dropouts, outage windows and samples after the tracker was stopped
     published: int = 0  # on telecath/<s>/tracker/tip
     measured_rate_hz: float = 0.0  # samples delivered over the last second
     age_ms: float | None = None  # now - t_measured of the newest sample (None: none yet)
@@ -139,7 +139,7 @@ class TipControlStatus(msgspec.Struct):
 
     state: str = "open"
     tip_target_cm: tuple[float, float, float] | None = None  # of the last closed-loop command applied
-    error_cm: float | None = None  # |target - the newest tracker sample| (noisy, one latency old)
+    error_cm: float | None = None  # |target - the newest tracker sample| (noisy, one latency old; None: not fresh)
     fallbacks: int = 0  # times it fell back to open loop (closed -> fallback)
     tracker_lost: int = 0  # HOLDs for tracker_lost
     fallback_s: float | None = None  # how long the current fallback has lasted

@@ -22,9 +22,10 @@ pytestmark = pytest.mark.integration
 
 SESSION = "cl"
 TRACKED_STATUSES = 15  # closed-loop statuses (10 Hz polls) seen before the tracker is stopped
-# The sweep operator moves the target at up to 10 mm/s, 38 deg/s and 31 deg/s; the plant has 6 mm and 14 deg of
-# shaft play the master's tip map does not know (its target is the design kinematics'). Lockstep MEE closed loop
-# is 0.6-2 mm; the bound is loose for a loaded 2-core box, where the follower's loop may skip ticks.
+# The sweep operator at half scale moves the target at up to 5 mm/s, 19 deg/s and 15 deg/s (at full scale R would
+# need all the controller's speed, 0.95 x 40 deg/s, and the 14 deg of shaft play could not be taken up); the plant's
+# 6 mm and 14 deg of shaft play are not in the master's design kinematics. Lockstep MEE closed loop is 0.6-2 mm,
+# open loop 6-15 mm; the bound is loose for a loaded 2-core box, where the follower's loop may skip ticks.
 MEDIAN_TIP_ERROR_CM = 0.5
 
 
@@ -56,7 +57,7 @@ def test_both_sites_closed_the_tip_tracks_and_a_stopped_tracker_falls_back_then_
     try:
         follower.wait_ready(40.0)
         master = SiteProcess("master", "--session", SESSION, "--connect", endpoint, "--rate", "500",
-                             "--control", "closed", "--operator", "sweep", "--duration", "30")
+                             "--control", "closed", "--operator", "sweep", "--scale", "0.5,0.5,0.5", "--duration", "30")
         master.wait_ready(40.0)
         z = open_session(TransportConfig(connect=(endpoint,)))
         poller = threading.Thread(target=_poll, args=(z, stop, seen), daemon=True)
@@ -82,6 +83,8 @@ def test_both_sites_closed_the_tip_tracks_and_a_stopped_tracker_falls_back_then_
                 if s.mode == "ENGAGED" and s.tip_control.state == "closed" and s.tip_control.tip_target_cm]
     assert len(tracking) >= TRACKED_STATUSES
     errors = [math.dist(s.tip.position_cm, s.tip_control.tip_target_cm) for s, _ in tracking]
+    print(f"tip error, closed loop: median {statistics.median(errors):.3f} cm, max {max(errors):.3f} cm "
+          f"over {len(errors)} statuses")
     assert statistics.median(errors) < MEDIAN_TIP_ERROR_CM, sorted(errors)
     # the tracker's health while it runs: about its 40 Hz, fresh, its liveliness token seen by an observer
     assert statistics.median(s.tracker.measured_rate_hz for s, _ in tracking) > 20
@@ -96,9 +99,11 @@ def test_both_sites_closed_the_tip_tracks_and_a_stopped_tracker_falls_back_then_
     assert statuses[lost].tip_control.state == "lost" and statuses[lost].tip_control.tracker_lost == 1
     assert not statuses[lost].tracker.alive and seen[lost][2] == []
     assert statuses[lost].tip_control.fallbacks >= 1
+    # the simulated operator re-engages after a HOLD: without a tracker each engage falls back and HOLDs again
     held = [e for e in summary["hold_events"] if e["reason"] == "tracker_lost"]
-    assert len(held) == 1, summary["hold_events"]
-    assert summary["control"] == "closed" and summary["tip_control"]["state"] == "lost"
+    assert len(held) >= 1 and summary["tip_control"]["tracker_lost"] == len(held), summary["hold_events"]
+    assert summary["control"] == "closed" and summary["tip_control"]["state"] in ("fallback", "lost")
+    assert summary["tracker"]["delivered"] > 0 and summary["tracker"]["dropped"] > 0  # what came after the stop
 
 
 @pytest.fixture
