@@ -10,6 +10,8 @@ from follower_site.load_cell import ForceSensors, SensingConfig
 from follower_site.mechanism_device import SIM_START, MechanismConfig, MechanismFollowerDevice
 from follower_site.mcu_sim import McuSim
 from follower_site.rod_worker import InlineRod, LiveCatheter, RodWorkerProcess
+from telecath.core.errors import UserError
+from telecath.core.units import parse_positive_float
 
 ROD_MODES = ("process", "inline", "off")  # a worker process, stepped on the caller's clock, tip map only
 
@@ -21,6 +23,17 @@ def vessel_environment(wall_mm: float, stiffness_n_per_m: float, friction: float
     wall = VesselWall(position_mm=wall_mm, stiffness_n_per_m=stiffness_n_per_m,
                       **({} if friction is None else {"friction_coefficient": friction}))
     return VesselEnvironment(wall=wall)
+
+
+def check_rigid_shaft(shaft_play_t: str | None, shaft_play_r: str | None) -> None:
+    """UserError unless ``--shaft-play-t/-r`` (their raw values, None: not given) leave the shaft rigid:
+    with ``--wall vessel`` the load cell reads the catheter's loads through the shaft, and a play there
+    would need a slip model of the grippers (the force while the feeder crosses the slack), which the
+    vessel does not have. Not silently rigid: the combination is refused."""
+    for flag, raw in (("--shaft-play-t", shaft_play_t), ("--shaft-play-r", shaft_play_r)):
+        if raw is not None and parse_positive_float(raw, flag, strict=False) != 0:
+            raise UserError(f"{flag} {raw}: --wall vessel runs a rigid shaft (the load cell reads the tip "
+                            f"through it; no slip model for a play); give {flag} 0 or leave it out")
 
 
 def live_catheter(environment, rod: str = "process", tip_rate_hz: float = 250.0,

@@ -21,6 +21,7 @@ or dissipates energy (the wall is a spring-damper, frictions oppose the velocity
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -197,4 +198,49 @@ def step_rod_in_vessel(model, state, loads, wall: VesselWall, wall_z_m: float, w
     return new, wall_force(new.nodes[-1][None])[0]
 
 
-__all__ = ["VesselWall", "Introducer", "Lumen", "VesselEnvironment", "step_rod_in_vessel"]
+def _rates(model, state, previous_aux: np.ndarray) -> np.ndarray:
+    """x_t at ``state``'s time (n, S, 3, 4), recovered from its BDF-alpha history and the aux one
+    step earlier (history = c1 x_i + c2 x_i-1 + d1 x_t,i; at rest x_i-1 = x_i gives x_t = 0)."""
+    if model.d1 == 0.0:  # BDF2 (alpha = 0) keeps no rate in its history: the backward difference
+        return (state.aux - previous_aux) / model.dt
+    return (state.history - model.c1 * state.aux - model.c2 * previous_aux) / model.d1
+
+
+def _with_history(model, state, aux_before: np.ndarray, rates: np.ndarray):
+    """``state`` re-expressed for ``model``'s time step: its history from x now, x one of the
+    model's steps earlier (``aux_before``) and x_t now."""
+    history = model.c1 * state.aux + model.c2 * aux_before + model.d1 * rates
+    return dataclasses.replace(state, dt=model.dt, history=history)
+
+
+def substep_rod_in_vessel(model, fine_model, state, previous_aux: np.ndarray, loads, wall: VesselWall,
+                          wall_z_from_m: float, wall_z_to_m: float, wall_velocity_m_s: float):
+    """One of ``model``'s steps as m = model.dt / fine_model.dt steps of ``fine_model`` (the same
+    rod, a shorter dt), the wall moving linearly from ``wall_z_from_m`` to ``wall_z_to_m``: for a
+    snap-through (the tip breaking loose from the wall's friction) faster than one step, where
+    the shooting does not converge at dt. ``previous_aux``: the aux of the state one step of
+    ``model`` before ``state`` (``state.aux`` at rest). The BDF-alpha history is carried over
+    through x_t (first order in the changed step), so the coarse stepping goes on afterwards.
+
+    Returns (new state for ``model``, wall force on the tip (3,) N, fine steps taken)."""
+    m = int(round(model.dt / fine_model.dt))
+    if m < 2 or abs(m * fine_model.dt - model.dt) > 1e-12:
+        raise ValueError(f"substeps: fine dt must divide dt into >= 2 steps, got {model.dt!r} / {fine_model.dt!r}")
+    rates = _rates(model, state, previous_aux)
+    start_aux = state.aux
+    fine = _with_history(fine_model, state, state.aux - fine_model.dt * rates, rates)
+    fine = dataclasses.replace(fine, previous_base_wrench=state.base_wrench
+                               - (state.base_wrench - state.previous_base_wrench) / m)
+    before = start_aux
+    force = np.zeros(3)
+    for i in range(1, m + 1):
+        wall_z = wall_z_from_m + (wall_z_to_m - wall_z_from_m) * i / m
+        before = fine.aux
+        fine, force = step_rod_in_vessel(fine_model, fine, loads, wall, wall_z, wall_velocity_m_s)
+    rates = _rates(fine_model, fine, before)
+    coarse = _with_history(model, fine, start_aux, rates)
+    # the predictor (2 x_now - x_before) extrapolates one coarse step from here
+    return dataclasses.replace(coarse, previous_base_wrench=state.base_wrench), force, m
+
+
+__all__ = ["VesselWall", "Introducer", "Lumen", "VesselEnvironment", "step_rod_in_vessel", "substep_rod_in_vessel"]

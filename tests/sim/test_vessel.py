@@ -70,3 +70,39 @@ def test_a_rod_pushed_into_the_wall_bends_at_its_buckling_load_instead_of_penetr
     assert state.tip_position[2] < z + 1e-3  # penetration below 1 mm: 1 N at 1000 N/m
     assert abs(state.tip_position[1]) > 0.01  # the section bent sideways (gravity chose the side)
     assert state.nodes[0, 2, 4] == pytest.approx(forces[-1], abs=0.02)  # the base carries the tip load
+
+
+def test_substeps_keep_a_rod_at_rest_and_move_a_swinging_one_toward_the_finer_solution():
+    """substep_rod_in_vessel carries the BDF-alpha history across the change of step: a rod in
+    equilibrium stays exactly there (before and after the coarse stepping resumes), and a rod
+    swinging under a sudden tendon pull lands nearer the all-fine solution than one coarse step."""
+    from sim.catheter.dynamics import CatheterDynamics
+    from sim.catheter.kinematics import CatheterKinematics
+    from sim.catheter.params import RodLoads
+    from sim.vessel import substep_rod_in_vessel
+
+    kin = CatheterKinematics()
+    coarse, fine = (CatheterDynamics(kin.params, dt=dt, nodes=20) for dt in (0.005, 0.005 / 4))
+    wall, far = VesselWall(friction_coefficient=0.0), 1.0  # a wall the tip never reaches
+    rest_loads = RodLoads(gravity_m_s2=kin.frame.gravity_in_rod_frame(0.0))
+    pull = RodLoads(gravity_m_s2=rest_loads.gravity_m_s2, tendon_tension_n=kin.params.tension_for_tip_angle(0.5))
+
+    rest = coarse.initial_state(pull)
+    still, _, m = substep_rod_in_vessel(coarse, fine, rest, rest.aux, pull, wall, far, far, 0.0)
+    assert m == 4 and still.time_s == pytest.approx(0.005)
+    after, _ = step_rod_in_vessel(coarse, still, pull, wall, far, 0.0)
+    assert np.abs(after.tip_position - rest.tip_position).max() < 1e-12
+
+    state, before = coarse.initial_state(rest_loads), None
+    for _ in range(4):
+        before, (state, _) = state.aux, step_rod_in_vessel(coarse, state, pull, wall, far, 0.0)
+    reference = fine.initial_state(rest_loads)
+    for _ in range(20):
+        reference, _ = step_rod_in_vessel(fine, reference, pull, wall, far, 0.0)
+    sub, _, _ = substep_rod_in_vessel(coarse, fine, state, before, pull, wall, far, far, 0.0)
+    one, _ = step_rod_in_vessel(coarse, state, pull, wall, far, 0.0)
+    assert sub.time_s == pytest.approx(reference.time_s) == pytest.approx(one.time_s)
+    error = lambda s: np.abs(s.tip_position - reference.tip_position).max()  # noqa: E731
+    assert error(sub) < error(one)
+    with pytest.raises(ValueError, match="substeps"):
+        substep_rod_in_vessel(coarse, coarse, state, before, pull, wall, far, far, 0.0)
