@@ -11,6 +11,8 @@ It prints one JSON line ``{"event": "ready", "path": ..., "port": ...}`` on stdo
 ``stalled``, ``resumed``, ``unplugged``, ``replugged`` as they happen) and runs until Ctrl-C or
 ``--duration``. Faults count from the host's first frame: ``--stall 200ms@5s`` freezes the board,
 ``--unplug 8s@10s`` pulls the port for 8 s (the board loses power: it comes back un-homed).
+On a loaded machine ``--rt-priority N`` runs the board loop SCHED_FIFO (the sites' loop flag:
+a real board's timer never waits for a scheduler; ``telecath demo --rt-priority N`` passes it on).
 """
 
 from __future__ import annotations
@@ -21,7 +23,9 @@ import signal
 import sys
 import threading
 
+from telecath.cli.loop_flags import add_rt_priority_argument, rt_priority_from_args
 from telecath.core.errors import UserError
+from telecath.core.loop import LoopTuning, tuned_loop_thread
 from telecath.core.units import parse_duration, parse_float
 from transport.serial.port import DEFAULT_BAUD
 
@@ -41,6 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"--port DEV: the line's baud rate (default {DEFAULT_BAUD}; a pty has none)")
     parser.add_argument("--rate", default="1000", metavar="HZ", help="board tick and state rate (default 1000)")
     parser.add_argument("--duration", metavar="SECONDS", help="stop after this long (default: until Ctrl-C)")
+    add_rt_priority_argument(parser, "the board loop")  # a real board's timer never waits for a scheduler
     g = parser.add_argument_group("faults (both directions; times from the host's first frame)")
     g.add_argument("--corrupt", default="0", metavar="BER", help="flip each bit with this probability (e.g. 1e-4)")
     g.add_argument("--drop-bytes", default="0", metavar="P", help="lose each byte with this probability (e.g. 1e-4)")
@@ -125,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
     from transport.serial.pty_board import BoardRuntime, line_for
 
     rate = parse_float(args.rate, "--rate", 1.0, 20000.0, unit="Hz")
+    tuning = LoopTuning(rt_priority=rt_priority_from_args(args))
     duration = parse_duration(args.duration, "--duration") if args.duration else None
     faults = _faults(args)
     line = line_for(args.port, args.pty, _baud(args.baud))
@@ -135,7 +141,8 @@ def run(args: argparse.Namespace) -> int:
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
     runtime = BoardRuntime(model, line, faults, on_event=_event)
     try:
-        runtime.run(stop, duration)
+        with tuned_loop_thread(tuning):  # the board loop runs on this thread, the emulator's only one
+            runtime.run(stop, duration)
     except FileExistsError as exc:
         raise UserError(f"--port {args.port}: {exc}") from None
     _event("stopped", frames_rx=runtime.frames_rx, frames_tx=runtime.frames_tx, errors_sent=runtime.errors_sent,

@@ -27,13 +27,23 @@ def add_loop_arguments(parser: argparse.ArgumentParser, cpu_metavar: str = "N",
                    help="sleep until this long before each deadline, then busy-wait on the clock "
                         f"(default {SITE_TUNING.spin_s * 1e6:g}; 0: sleep all the way)")
     g.add_argument("--cpu", metavar=cpu_metavar, help=cpu_help)
-    g.add_argument("--rt-priority", metavar="N",
-                   help="run the loop thread SCHED_FIFO at priority N, 1-99 (needs root, CAP_SYS_NICE or "
-                        "LimitRTPRIO; default: normal scheduling)")
+    add_rt_priority_argument(g)
     g.add_argument("--rt-io-priority", metavar="M",
                    help="with --rt-priority N: also run the site's other threads (Zenoh I/O and callbacks, which "
                         "take the GIL) SCHED_FIFO at M < N, so none is preempted while the loop waits for the GIL "
                         "(default: normal scheduling)")
+
+
+def add_rt_priority_argument(group, what: str = "the loop thread") -> None:
+    """``--rt-priority N`` (a site's loop; ``telecath board-emulator``'s board loop)."""
+    group.add_argument("--rt-priority", metavar="N",
+                       help=f"run {what} SCHED_FIFO at priority N, 1-99 (needs root, CAP_SYS_NICE or "
+                            "LimitRTPRIO; default: normal scheduling)")
+
+
+def rt_priority_from_args(args: argparse.Namespace) -> int | None:
+    """``--rt-priority``'s value (None: not given); a bad one is a one-line UserError."""
+    return _parse_int(args.rt_priority, "--rt-priority", 1, 99) if args.rt_priority is not None else None
 
 
 def tuning_from_args(args: argparse.Namespace, rate_hz: float) -> LoopTuning:
@@ -47,7 +57,7 @@ def tuning_from_args(args: argparse.Namespace, rate_hz: float) -> LoopTuning:
     cpus = allowed_cpus()
     if cpu is not None and cpus is not None and cpu not in cpus:
         raise UserError(f"--cpu {cpu}: not a CPU this process may use (allowed: {','.join(map(str, sorted(cpus)))})")
-    rt = _parse_int(args.rt_priority, "--rt-priority", 1, 99) if args.rt_priority is not None else None
+    rt = rt_priority_from_args(args)
     rt_io = _parse_int(args.rt_io_priority, "--rt-io-priority", 1, 99) if args.rt_io_priority is not None else None
     if rt_io is not None and (rt is None or rt_io >= rt):
         raise UserError(f"--rt-io-priority: needs --rt-priority N and must be below it, got {rt_io}"

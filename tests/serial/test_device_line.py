@@ -130,6 +130,7 @@ def test_board_emulator_cli_serves_on_an_existing_pty_path(cable):
     (lambda p: None, ["--port", "/dev/null"], "--port /dev/null: not a serial device or pty"),
     (lambda p: None, ["--pty", "--port", "/dev/null"], "--port /dev/null: is a device; --pty makes a new"),
     (lambda p: None, ["--port", "/dev/null", "--baud", "fast"], "--baud: expected a positive whole number"),
+    (lambda p: None, ["--rt-priority", "0"], "--rt-priority: must be 1-99"),
 ])
 def test_board_emulator_port_mistakes_are_one_line(tmp_path, make, flags, message):
     path = tmp_path / "file"
@@ -139,6 +140,17 @@ def test_board_emulator_port_mistakes_are_one_line(tmp_path, make, flags, messag
                           text=True, timeout=60)
     assert done.returncode == 2 and message in done.stderr, done.stderr
     assert len(done.stderr.strip().splitlines()) == 1
+
+
+def test_board_emulator_runs_its_board_loop_at_a_real_time_priority():
+    done = subprocess.run([sys.executable, "-m", "telecath.cli", "board-emulator", "--board", "master",
+                           "--rt-priority", "1", "--duration", "0.3"], cwd=REPO, capture_output=True, text=True,
+                          timeout=60)
+    if "not permitted" in done.stderr:
+        pytest.skip("SCHED_FIFO is not permitted here (needs root, CAP_SYS_NICE or LimitRTPRIO)")
+    assert done.returncode == 0, done.stderr
+    stopped = json.loads(done.stdout.strip().splitlines()[-1])
+    assert stopped["event"] == "stopped" and stopped["frames_tx"] > 100  # it ticked: 0.3 s at 1 kHz
 
 
 def test_a_device_in_use_by_another_emulator_is_busy(cable):
