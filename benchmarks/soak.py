@@ -59,6 +59,8 @@ def main() -> int:
     print(f"{'process':<10} {'RSS end MB':>10} {'growth MB':>10}")
     for name, growth in result["rss_growth_mb"].items():
         print(f"{name:<10} {result['rss_mb_end'][name]:>10} {growth:>10}")
+    for name, series in result["rss_mb_series"].items():
+        print(f"{name} RSS MB over time: " + ", ".join(f"{t:g}s {mb:g}" for t, mb in series))
     for site, loop in result["loop_p99_us"].items():
         print(f"{site} loop p99: first {loop['first']} us, last {loop['last']} us, ratio {loop['ratio']}")
     print(f"follower HOLDs: {result['holds']}; not-ENGAGED samples: {result['not_engaged_samples']}; "

@@ -58,6 +58,15 @@ class ProcessMemory:
         late = [rss for t, rss in self.samples if t >= after_s]
         return round((late[-1] - late[0]) / 1e6, 2) if len(late) >= 2 else None
 
+    def series_mb(self, points: int = 30) -> list[tuple[float, float]]:
+        """(s, RSS MB) at about ``points`` evenly spaced samples and the last one: a steady climb is a
+        leak, a step that stays is a high-water mark (a backlog once drained)."""
+        stride = max(1, len(self.samples) // points)
+        picked = self.samples[::stride]
+        if picked and picked[-1] is not self.samples[-1]:
+            picked.append(self.samples[-1])
+        return [(round(t, 1), round(rss / 1e6, 1)) for t, rss in picked]
+
 
 @dataclass
 class LoopWindows:
@@ -94,6 +103,7 @@ class SoakReport:
             "rss_growth_mb": {name: m.growth_mb(warm) for name, m in self.memory.items()},
             "rss_mb_end": {name: round(m.samples[-1][1] / 1e6, 1) if m.samples else None
                            for name, m in self.memory.items()},
+            "rss_mb_series": {name: m.series_mb() for name, m in self.memory.items()},
             "loop_p99_us": {site: {"first": w.first_p99_us, "last": w.last_p99_us, "ratio": w.ratio}
                             for site, w in self.loops.items()},
             "holds": self.holds,
