@@ -24,12 +24,20 @@ Each tick:
    the error is extrapolated along dJ: b(x) = b + dJ (x - x_b).
 2. **Solve.** x* with f(x*) + b(x*) = target by damped least-squares Newton steps with J0 + dJ, warm
    started from the last solution moved by the ideal (design) inverse's change, so the branch (bend
-   sign, roll turn) follows the operator's.
+   sign, roll turn) follows the operator's. The roll stays within ``max_roll_deviation_deg`` of the
+   operator's and within ``roll_deviation_per_tip_deg`` per deg of the operator's tip angle: near
+   straight a roll barely moves the tip, and a large one there (to lift the marker's sag) is one the
+   next bend has to undo at the speed limit.
+   **Feed-forward:** x* moves on along the target's rate (least-squares slope over ``rate_window_s``)
+   mapped through J0 + dJ, damped toward the ideal inverse's rate where J is singular, for ``lead_s``:
+   the drives' and the tip's lag are taken up in advance.
 3. **Invert the nonlinearities.** Tip angle -> knob: the asymmetric tip curve, then the play operators
    given their current states, then the dead zone (each monotone: solved by bisection); shaft T, R ->
    handler T, R: the inverse of the play (of all handler positions giving the shaft position, the one
    closest to the last command: no needless motion inside the backlash band).
-4. **Limit.** Clamp to the joint range and move at most ``speed_fraction`` of the speed limit per DOF.
+4. **Limit.** Translation stays inside ``feeder_reach_mm`` (a grip-insert-release feeder's stroke: past
+   it the feeder regrips and T stalls for seconds) unless the operator's setpoint leaves it. Clamp to
+   the joint range and move at most ``speed_fraction`` of the speed limit per DOF.
 
 Without a tracker sample for ``tracker_timeout_s`` it runs on the model alone with the last error
 estimate (``fallback``: open loop, and says so); after ``fallback_hold_s`` of that it reports
@@ -67,10 +75,19 @@ class TipControlConfig:
     max_extrapolation_cm: float = 0.3  # |dJ (x - x_b)| is clipped to this
     damping: float = 0.003  # Levenberg damping of the Newton step (cm per unit of x)
     ideal_pull: float = 0.0005  # a weak pull of the solution toward the ideal inverse (cm per unit of x)
-    max_roll_deviation_deg: float = 120.0  # the solved shaft roll stays this close to the operator's
+    # The solved shaft roll stays this close to the operator's, and within roll_deviation_per_tip_deg per deg of
+    # the operator's tip angle: near straight, roll barely moves the tip; a large roll there (to lift the sag)
+    # is one the next bend must undo at the speed limit.
+    max_roll_deviation_deg: float = 30.0
+    roll_deviation_per_tip_deg: float = 1.0
     newton_steps: int = 2
     solve_period_s: float = 0.004  # the target joints are solved at this period; the command moves toward them every tick
     speed_fraction: float = 0.95  # of the joint speed limits
+    lead_s: float = 0.015  # velocity feed-forward: the joints are solved for where the target will be this much later
+    rate_window_s: float = 0.03  # the target's rate is the least-squares slope of its last this many s
+    rate_damping: float = 0.01  # cm per unit of x: where J is singular the feed-forward moves at the ideal's rate
+    feeder_reach_mm: float | None = None  # handler T the feeder reaches without a regrip (None: no such end);
+    # the command crosses it only where the operator's setpoint does (a grip-insert-release regrip stalls T for s)
     history_s: float = 0.5  # measured-joint history kept to align late samples (s)
 
     def __post_init__(self) -> None:
@@ -79,6 +96,9 @@ class TipControlConfig:
                 raise ValueError(f"tip control {name}: must be > 0, got {getattr(self, name)!r}")
         if not 0 < self.speed_fraction <= 1:
             raise ValueError(f"tip control speed_fraction: must be in (0, 1], got {self.speed_fraction!r}")
+        if not (0 <= self.lead_s < 1 and self.rate_window_s > 0):
+            raise ValueError(f"tip control lead_s/rate_window_s: must be in [0, 1) / > 0, got "
+                             f"{self.lead_s!r} / {self.rate_window_s!r}")
         if not 0 <= self.broyden_rate <= 1:
             raise ValueError(f"tip control broyden_rate: must be in [0, 1], got {self.broyden_rate!r}")
 
@@ -133,6 +153,7 @@ class TipController:
         self._knob_state = model.knob.initial_state()
         self._tr_state = None
         self._history: deque[tuple[float, np.ndarray]] = deque()
+        self._targets: deque[tuple[float, np.ndarray]] = deque()  # (t, target (3,) + ideal (3,)) for the rates
         self.bias = np.zeros(3)
         self._bias_var = np.full(3, 1.0)  # cm^2: the first sample sets the bias
         self._bias_x: np.ndarray | None = None  # effective joints where the bias was last estimated
@@ -208,6 +229,7 @@ class TipController:
         self._x_solution = None
         self._x_ideal = None
         self._goal = None
+        self._targets.clear()
         self._last_t = None
         self.fallback_since = None
         self.state = WAITING if self.last_sample_t is None else self.state
@@ -216,8 +238,12 @@ class TipController:
         """One engaged tick: ``target_cm`` (3,) the desired tip, ``setpoint`` the operator's joints (warm
         start and branch). Call :meth:`observe` first."""
         target = np.asarray(target_cm, dtype=float)
+        self._targets.append((now, np.concatenate([target, self.ideal_effective(setpoint)])))
+        while self._targets[0][0] < now - self.config.rate_window_s:
+            self._targets.popleft()
         if self._goal is None or now >= self._next_solve:
-            self._goal = self._invert(self._solve(target, setpoint))
+            x = self._solve(target, setpoint)
+            self._goal = self._invert(self._lead(x), setpoint)
             self._next_solve = now + self.config.solve_period_s - 1e-9
         command = self._limit(now, self._goal, measured)
         estimate = None if self._bias_x is None else float(np.linalg.norm(target - self._predict(self.x_measured)))
@@ -320,20 +346,49 @@ class TipController:
         pull = cfg.ideal_pull ** 2  # a weak pull toward the ideal solution: no drift where J is singular
         damped = (cfg.damping ** 2 + pull) * np.eye(3)
         J = self.jacobian(x) + (self.dJ if self._bias_x is not None else 0.0)
+        roll_cap = min(cfg.max_roll_deviation_deg, cfg.roll_deviation_per_tip_deg * abs(float(ideal[2])))
         for _ in range(cfg.newton_steps):
             e = target - self._predict(x)
             x = x + np.linalg.solve(J.T @ J + damped, J.T @ e + pull * (ideal - x))
-            x[1] = ideal[1] + max(-cfg.max_roll_deviation_deg, min(cfg.max_roll_deviation_deg, x[1] - ideal[1]))
+            x[1] = ideal[1] + max(-roll_cap, min(roll_cap, x[1] - ideal[1]))
             x = np.minimum(np.maximum(x, self._x_low), self._x_high)  # reachable: joint range, knob range, map
         self._x_solution = x
         return x
 
-    def _invert(self, x: np.ndarray) -> Joints:
+    def _rates(self) -> tuple[np.ndarray, np.ndarray]:
+        """The target's (cm/s, (3,)) and the ideal solution's (x units/s, (3,)) least-squares slopes."""
+        if len(self._targets) < 2:
+            return np.zeros(3), np.zeros(3)
+        t = np.array([a for a, _ in self._targets])
+        v = np.array([b for _, b in self._targets])
+        dt = t - t.mean()
+        spread = float(dt @ dt)
+        if spread <= 0:
+            return np.zeros(3), np.zeros(3)
+        slope = dt @ (v - v.mean(axis=0)) / spread
+        return slope[:3], slope[3:]
+
+    def _lead(self, x: np.ndarray) -> np.ndarray:
+        """Velocity feed-forward: x moved along the target's rate mapped through J (damped toward the ideal's
+        rate where J is singular) for ``lead_s``: the drives' and the tip's lag are taken up in advance."""
+        cfg = self.config
+        if cfg.lead_s == 0:
+            return x
+        target_rate, ideal_rate = self._rates()
+        J = self.jacobian(x) + (self.dJ if self._bias_x is not None else 0.0)
+        lam = cfg.rate_damping ** 2
+        rate = np.linalg.solve(J.T @ J + lam * np.eye(3), J.T @ target_rate + lam * ideal_rate)
+        return np.minimum(np.maximum(x + cfg.lead_s * rate, self._x_low), self._x_high)
+
+    def _invert(self, x: np.ndarray, setpoint: Joints) -> Joints:
         previous = self._command
         b = self.knob_for_tip(float(x[2]))
         tr = self.model.transmission
         t_state, r_state = self._tr_state
         t = _play_inverse(tr.translation.half_widths, t_state, float(x[0]), previous.T_mm if previous else None)
+        reach = self.config.feeder_reach_mm
+        if reach is not None:
+            t = min(t, max(reach, setpoint.T_mm))
         r = _play_inverse(tr.rotation.half_widths, r_state, float(x[1]), previous.R_deg if previous else None)
         return Joints(t, r, b)
 

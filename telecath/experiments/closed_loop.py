@@ -70,11 +70,15 @@ def controller_model(settings: ClosedLoopSettings, play_t_mm: float, play_r_deg:
 
 
 def tip_controller(settings: ClosedLoopSettings, limits: JointLimits, play_t_mm: float, play_r_deg: float,
-                   marker_g: float):
+                   marker_g: float, feeder_reach_mm: float | None = None):
+    """``feeder_reach_mm``: the handler T the follower's feeder reaches without a regrip (the mechanism's cart
+    stroke from its homed pose; None: a follower without one). It is the mechanism's geometry, not the
+    catheter's: the controller knows it exactly."""
     from follower_site.tip_control import TipControlConfig, TipController
 
     return TipController(controller_model(settings, play_t_mm, play_r_deg, marker_g), limits,
-                         TipControlConfig(measurement_noise_cm=max(settings.tracker.noise_mm, 0.1) / 10.0))
+                         TipControlConfig(measurement_noise_cm=max(settings.tracker.noise_mm, 0.1) / 10.0,
+                                          feeder_reach_mm=feeder_reach_mm))
 
 
 def tip_space():
@@ -111,6 +115,49 @@ def comparison_rows(open_results: list[dict], closed_results: list[dict]) -> lis
     return rows
 
 
+def approach_rows(open_results: list[dict], closed_results: list[dict]) -> list[dict]:
+    """One row per (cell, approaching scenario, point): the distance of the dwell's end to the ideal point
+    (cm), open and closed, and where each got to (mean over repeats, world cm)."""
+    rows = []
+    for o_cell, c_cell in zip(open_results, closed_results):
+        label = ", ".join(f"{k}={v}" for k, v in o_cell["cell"].items()) or impairment_label(o_cell.get("impairment"))
+        for name, o in o_cell["scenarios"].items():
+            c = c_cell["scenarios"].get(name)
+            if c is None or "approach" not in o:
+                continue
+            for oa, ca in zip(o["approach"], c["approach"]):
+                rows.append({"cell": label, "scenario": name, "point": oa["point"], "ideal_cm": oa["ideal_cm"],
+                             "open_mean_cm": oa["mean_cm"], "closed_mean_cm": ca["mean_cm"],
+                             "open_error_cm": oa["error_to_ideal_cm"], "closed_error_cm": ca["error_to_ideal_cm"]})
+    return rows
+
+
+def approach_figure(plt, rows: list[dict], png) -> None:
+    """Ideal points and where open and closed loop got to, per plane, each joined to its ideal point."""
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.8))
+    for ax, (i, j), plane in zip(axes, ((0, 1), (0, 2), (1, 2)), PLANES):
+        for k, r in enumerate(rows):
+            ideal = r["ideal_cm"]
+            ax.plot(ideal[i], ideal[j], "kx", ms=8, label="ideal" if k == 0 else None)
+            for key, style, mode in (("open_mean_cm", "o", "open loop"), ("closed_mean_cm", "s", "closed loop")):
+                got = r[key]
+                if got is None:
+                    continue
+                color = "tab:red" if mode == "open loop" else "tab:blue"
+                ax.plot([ideal[i], got[i]], [ideal[j], got[j]], "-", color=color, lw=0.8)
+                ax.plot(got[i], got[j], style, color=color, mfc="none", label=mode if k == 0 else None)
+            ax.annotate(",".join(f"{v:g}" for v in r["point"]), (ideal[i], ideal[j]), fontsize=7,
+                        textcoords="offset points", xytext=(4, 4))
+        ax.set_xlabel(f"{plane[0]} (cm)")
+        ax.set_ylabel(f"{plane[2]} (cm)")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(f"approaching: {plane}")
+    axes[0].legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
 def impairment_label(impairment: dict | None) -> str:
     """The impairment of a run that is not a sweep cell (the --delay/--loss... flags), in words."""
     m2f, f2m = (impairment or {}).get("master_to_follower", "none"), (impairment or {}).get("follower_to_master", "none")
@@ -119,7 +166,8 @@ def impairment_label(impairment: dict | None) -> str:
     return f"m2f: {m2f}; f2m: {f2m}"
 
 
-def comparison_markdown(rows: list[dict], settings: ClosedLoopSettings, figures: list[str] = ()) -> str:
+def comparison_markdown(rows: list[dict], settings: ClosedLoopSettings, figures: list[str] = (),
+                        approach: list[dict] = ()) -> str:
     t = settings.tracker
     lines = ["# Closed- vs open-loop tip tracking", "",
              f"Tracker: {t.source}, {t.rate_hz:g} Hz, {t.latency_s * 1e3:g} ms latency, {t.noise_mm:g} mm noise per "
@@ -133,8 +181,16 @@ def comparison_markdown(rows: list[dict], settings: ClosedLoopSettings, figures:
         lines.append(f"| {r['cell']} | {r['scenario']} | {r['plane']} | {r['open_mee_cm']:.3f} | "
                      f"{r['open_mae_cm']:.3f} | {r['closed_mee_cm']:.3f} | {r['closed_mae_cm']:.3f} | {ratio} | "
                      f"{r['closed_holds']} |")
+    if approach:
+        lines += ["", "Approaching: distance of the dwell's end to the ideal point (cm, mean over repeats):", "",
+                  "| cell | point (T, R, B) | open | closed | open/closed |", "|---|---|---:|---:|---:|"]
+        for r in approach:
+            o, c = r["open_error_cm"], r["closed_error_cm"]
+            ratio = f"{o / c:.1f}x" if o is not None and c else "-"
+            lines.append(f"| {r['cell']} | ({', '.join(f'{v:g}' for v in r['point'])}) | "
+                         f"{'-' if o is None else f'{o:.3f}'} | {'-' if c is None else f'{c:.3f}'} | {ratio} |")
     if figures:
-        lines += ["", "Desired, open- and closed-loop tip per plane:", ""]
+        lines += ["", "Desired, open- and closed-loop tip per plane (paths), and where each approach ended:", ""]
         lines += [f"![{Path(f).stem}]({Path(f).name})" for f in figures]
     return "\n".join(lines) + "\n"
 
@@ -160,12 +216,13 @@ def overlay_figure(plt, name: str, open_plot: dict, closed_plot: dict, png) -> N
 
 def write_comparison(out, open_results: list[dict], closed_results: list[dict], settings: ClosedLoopSettings,
                      plots: bool = True) -> dict:
-    """``out/closed_loop.md``, ``closed_loop.csv`` and ``<path>_open_vs_closed[_<cell>].png`` (per sweep cell);
-    the rows and the figures' paths."""
+    """``out/closed_loop.md``, ``closed_loop.csv`` and ``<scenario>_open_vs_closed[_<cell>].png`` (per sweep
+    cell: the overlaid paths, or where each approach ended); the rows, the approach rows and the figures."""
     import csv
 
     out = Path(out)
     rows = comparison_rows(open_results, closed_results)
+    approach = approach_rows(open_results, closed_results)
     with open(out / "closed_loop.csv", "w", newline="", encoding="utf-8") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else ["cell"])
         writer.writeheader()
@@ -188,5 +245,10 @@ def write_comparison(out, open_results: list[dict], closed_results: list[dict], 
                         png = out / f"{name}_open_vs_closed{'_' + suffix if suffix else ''}.png"
                         overlay_figure(plt, name, o["_plot"], c["_plot"], png)
                         figures.append(str(png))
-    (out / "closed_loop.md").write_text(comparison_markdown(rows, settings, figures), encoding="utf-8")
-    return {"rows": rows, "figures": figures}
+                    elif "approach" in o and "approach" in c:
+                        png = out / f"{name}_open_vs_closed{'_' + suffix if suffix else ''}.png"
+                        approach_figure(plt, approach_rows([{**o_cell, "scenarios": {name: o}}],
+                                                           [{**c_cell, "scenarios": {name: c}}]), png)
+                        figures.append(str(png))
+    (out / "closed_loop.md").write_text(comparison_markdown(rows, settings, figures, approach), encoding="utf-8")
+    return {"rows": rows, "approach": approach, "figures": figures}

@@ -98,10 +98,13 @@ def build_sites(job: LockstepJob, motion: ScenarioMotion, flags: argparse.Namesp
     follower_device = mechanism_device.device_from_args(flags, job.limits, LagFollowerDevice(limits=job.limits))
     m2f, f2m = job.profile.spec_for(M2F, "command"), job.profile.spec_for(F2M, "feedback")
     closed = job.control == "closed"
+    mechanism = isinstance(follower_device, MechanismReporting)
+    # the cart's stroke from the homed pose (T = 0, the cart at its rear end): T beyond it costs a regrip
+    reach = getattr(getattr(follower_device, "config", None), "stroke_mm", None) if mechanism else None
     controller = tip_controller(job.closed_loop, job.limits, job.shaft_play_t_mm, job.shaft_play_r_deg,
-                                float(flags.marker_g)) if closed else None
+                                float(flags.marker_g), feeder_reach_mm=reach) if closed else None
     follower = FollowerCore(FollowerCoreConfig(safety=gate_config(m2f, job.watchdog_s, limits=job.limits)),
-                            mechanism=isinstance(follower_device, MechanismReporting), tip_control=controller)
+                            mechanism=mechanism, tip_control=controller)
     master = MasterCore(LOCKSTEP_SESSION_ID, MasterCoreConfig(rate_hz=job.rate_hz, control=job.control,
                                                               tip_space=tip_space() if closed else None))
     return LockstepSites(master, master_device, follower, follower_device,

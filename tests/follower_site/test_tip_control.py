@@ -40,8 +40,9 @@ class Plant:
     """The simulated catheter (marker map, shipped knob, 6 mm / 14 deg play) behind joints that follow the
     command at the speed limits: what the follower's lag device and catheter model do."""
 
-    def __init__(self, tip_map, start: Joints = Joints.ZERO):
-        self.map, self.q = tip_map, start
+    def __init__(self, tip_map, start: Joints = Joints.ZERO, lag_s: float = 0.0):
+        self.map, self.q, self.lag_s = tip_map, start, lag_s
+        self._lagged = start  # with lag_s > 0 the joints trail the speed-limited command by a first-order lag
         self.knob_state = DEFAULT_KNOB.initial_state()
         self.params = tr.TransmissionParams.of(6.0, 14.0)
         self.tr_state = tr.initial_state(self.params, start.T_mm, start.R_deg)
@@ -54,8 +55,13 @@ class Plant:
 
     def servo(self, command: Joints, dt: float) -> None:
         v = LIMITS.max_speed.as_tuple()
-        self.q = Joints.of(a + max(-s * dt, min(s * dt, c - a)) for a, c, s in zip(self.q.as_tuple(),
-                                                                                  command.as_tuple(), v))
+        moved = Joints.of(a + max(-s * dt, min(s * dt, c - a)) for a, c, s in zip(self._lagged.as_tuple(),
+                                                                                 command.as_tuple(), v))
+        self._lagged = moved
+        if self.lag_s > 0:
+            k = 1.0 - np.exp(-dt / self.lag_s)
+            moved = Joints.of(a + k * (b - a) for a, b in zip(self.q.as_tuple(), moved.as_tuple()))
+        self.q = moved
         self.tip = self._tip()
 
 
@@ -147,6 +153,68 @@ def test_a_moving_target_is_tracked_through_reversals_with_mismatched_play(maps)
 
     errors, _ = run(controller, plant, roll_and_back, tracker, 12.0)
     assert np.mean(errors[int(2 * RATE_HZ):]) < 0.2  # 2 mm including the reversals (open loop: ~8 mm)
+
+
+def test_a_straight_catheter_keeps_the_operators_roll_and_a_bend_from_it_is_tracked_at_once(maps):
+    """Straight, roll hardly moves the tip: correcting the marker's sag by rolling 90 deg would leave a roll
+    that the next bend has to undo at the speed limit (a 2 cm excursion). The roll stays near the operator's
+    (within roll_deviation_per_tip_deg x the tip angle), and the bend that follows is tracked."""
+    bare, marker = maps
+    plant = Plant(marker)
+    controller = TipController(scaled_model(bare, 1.0), LIMITS)
+    start_pose(plant, controller, Joints(55.0, 0.0, 0.0))
+    tracker = SimulatedTracker(TrackerConfig(seed=3))
+
+    def straight_then_bend(t):  # 2 s straight, then B 0 -> 25 at 25 deg/s
+        return Joints(55.0, 0.0, min(max(t - 2.0, 0.0) * 25.0, 25.0))
+
+    errors, _ = run(controller, plant, straight_then_bend, tracker, 4.0)
+    assert abs(plant.q.R_deg) < 40.0  # roll 30 deg at most, plus the 14 deg shaft play it takes up
+    assert np.mean(errors[int(2.5 * RATE_HZ):]) < 0.25  # the bend right after straight: 2.5 mm (was 1-2 cm)
+
+
+def test_velocity_feed_forward_takes_up_the_drives_lag_on_a_moving_target(maps):
+    """Joints that trail the command by 30 ms (a lag drive): with the default lead (15 ms: the loop's own
+    correction takes up part of a lag) the tip trails a roll at 20 deg/s less than without (side by side,
+    same plant, tracker and seed; 0.1 mm tracker noise, so that the lag is not lost in it)."""
+    bare, marker = maps
+
+    def roll(t):
+        return Joints(55.0, 20.0 * min(t, 4.0), 25.0)
+
+    means = {}
+    for lead in (0.0, TipControlConfig().lead_s):
+        plant = Plant(marker, lag_s=0.03)
+        controller = TipController(scaled_model(bare, 1.0), LIMITS, TipControlConfig(lead_s=lead))
+        start_pose(plant, controller, Joints(55.0, 0.0, 25.0))
+        errors, _ = run(controller, plant, roll, SimulatedTracker(TrackerConfig(seed=5, noise_mm=0.1)), 4.0)
+        means[lead] = float(np.mean(errors[int(1.5 * RATE_HZ):]))
+    assert means[TipControlConfig().lead_s] < 0.85 * means[0.0], means
+
+
+def test_the_command_stays_inside_the_feeders_reach_unless_the_operator_leaves_it(maps):
+    """Past the feeder's stroke the grip-insert-release mechanism regrips (T stalls for seconds): the
+    controller's play compensation must not take the handler there on its own."""
+    bare, marker = maps
+    plant = Plant(marker)
+    controller = TipController(scaled_model(bare, 1.0), LIMITS, TipControlConfig(feeder_reach_mm=60.0))
+    start_pose(plant, controller, Joints(50.0, 0.0, 25.0))
+    tracker = SimulatedTracker(TrackerConfig(seed=6))
+    _, _ = run(controller, plant, lambda t: Joints(59.5 if t < 2.0 else 65.0, 0.0, 25.0), tracker, 4.0)
+    assert plant.q.T_mm > 62.0  # the operator went past it: so may the command
+    plant2 = Plant(marker)
+    controller2 = TipController(scaled_model(bare, 1.0), LIMITS, TipControlConfig(feeder_reach_mm=60.0))
+    start_pose(plant2, controller2, Joints(50.0, 0.0, 25.0))
+    peak = []
+    for k in range(int(2.0 * RATE_HZ)):
+        now = k / RATE_HZ
+        controller2.observe(now, plant2.q, tracker.poll(now))
+        setpoint = Joints(59.5, 0.0, 25.0)
+        out = controller2.step(now, plant2.q, TipSpace.of(marker.kinematics).tip_target(setpoint), setpoint)
+        plant2.servo(out.command, 1 / RATE_HZ)
+        tracker.observe(now + 1 / RATE_HZ, plant2.tip)
+        peak.append(out.command.T_mm)
+    assert max(peak) <= 60.0 + 1e-9  # without the reach: 59.5 + 3 mm of play + the correction
 
 
 def test_without_the_tracker_it_falls_back_to_open_loop_then_reports_lost(maps):

@@ -76,3 +76,21 @@ def test_bad_tracker_flags_are_one_line_errors_naming_the_flag(capsys, tmp_path,
                  "--out", str(tmp_path / "x"), *argv]) != 0
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0]
+
+
+def test_the_comparison_lists_and_draws_where_each_approach_ended(tmp_path):
+    """The approaching scenario in closed_loop.md: per point the distance to the ideal point, open and
+    closed, and a figure of where each ended (synthetic results: no runs)."""
+    from telecath.experiments.closed_loop import ClosedLoopSettings, write_comparison
+
+    def cell(errors):
+        points = [{"point": [55.0, 0.0, 25.0], "ideal_cm": [30.0, -8.0, 38.0], "mean_cm": [30.0 + e, -8.0, 38.0],
+                   "error_to_ideal_cm": e} for e in errors]
+        return [{"cell": {}, "impairment": None, "scenarios": {"approaching": {"approach": points}}}]
+
+    written = write_comparison(tmp_path, cell([1.2]), cell([0.04]), ClosedLoopSettings())
+    assert written["approach"][0]["open_error_cm"] == 1.2 and written["approach"][0]["closed_error_cm"] == 0.04
+    markdown = (tmp_path / "closed_loop.md").read_text()
+    assert "| no impairment | (55, 0, 25) | 1.200 | 0.040 | 30.0x |" in markdown
+    assert "![approaching_open_vs_closed](approaching_open_vs_closed.png)" in markdown
+    assert (tmp_path / "approaching_open_vs_closed.png").stat().st_size > 10_000
