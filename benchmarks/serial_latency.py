@@ -10,14 +10,16 @@ wait for the board's next tick, its state write, pty, host decode. Printed besid
 wire time of the two frames at 1 and 2 Mbaud (a pty has no baud rate: the wire time is what a
 real UART adds) and the bandwidth budget (docs/serial.md).
 
-    python benchmarks/serial_latency.py [--seconds 10] [--budget] [--demo N]
+    python benchmarks/serial_latency.py [--seconds 10] [--budget] [--demo N [--rate-limit] [--rt-priority N [--rt-io-priority M]]]
 
-``--demo N``: N pairs of ``telecath demo --headless --json`` runs (the same scripted operator and
-``--seconds``), in-process simulation and ``--boards emulated`` alternated so the machine's load
-drifts over both alike; prints each run's tracking error RMS per DOF, its dropped commands, feeder
-faults and HOLDs, and for the emulated runs the board emulators' own tick gaps (a real board is
-never descheduled; an emulator process on a loaded machine is), then the ratio emulated /
-in-process of the mean tracking error (the target: within 10 %) and the load average.
+``--demo N``: N pairs of ``telecath demo --headless --json`` runs (the same scripted operator,
+``--seconds`` and settings: ``--rate-limit``, ``--rt-priority N`` go to both), in-process simulation
+and ``--boards emulated`` alternated so the machine's load drifts over both alike; prints each run's
+tracking error RMS per DOF, its dropped commands, feeder faults and HOLDs, and for the emulated runs
+the board emulators' own tick gaps (a real board is never descheduled; an emulator process on a
+loaded machine is), then the ratio emulated / in-process per DOF: each pair's, their median and
+range, and that of the means (the target: within 10 %), and the load average. The demo has no
+randomness without impairment flags: a pair differs only in ``--boards``.
 """
 
 from __future__ import annotations
@@ -100,11 +102,13 @@ def _board_timing(log_dir: Path) -> dict:
     return timing
 
 
-def _demo(boards: str, seconds: float) -> dict:
+def _demo(boards: str, seconds: float, settings: list[str]) -> dict:
     log_dir = Path(tempfile.mkdtemp(prefix=f"telecath-demo-{boards}-"))
     out = subprocess.run([sys.executable, "-m", "telecath.cli", "demo", "--headless", "--json", "--duration",
-                          f"{seconds:g}", "--boards", boards, "--keep-logs", str(log_dir)],
+                          f"{seconds:g}", "--boards", boards, "--keep-logs", str(log_dir), *settings],
                          capture_output=True, text=True, cwd=REPO, timeout=300)
+    if out.returncode != 0:
+        raise SystemExit(f"telecath demo --boards {boards} failed: {out.stderr.strip()[-2000:]}")
     summary = json.loads(out.stdout.strip().splitlines()[-1])
     feeder = summary.get("feeder") or {}
     result = {"tracking_error_rms": summary["tracking_error_rms"], "dropped": summary["dropped"],
@@ -117,17 +121,33 @@ def _demo(boards: str, seconds: float) -> dict:
     return result
 
 
-def compare_demo(pairs: int, seconds: float) -> int:
+DOFS = ("T_mm", "R_deg", "B_deg")
+
+
+def pair_ratios(sim: list[dict], emulated: list[dict]) -> dict:
+    """Tracking error RMS emulated / in-process per DOF: each pair's (run i of each kind, run side by
+    side), their median and range, and the ratio of the means."""
+    pairs = [{k: round(e["tracking_error_rms"][k] / s["tracking_error_rms"][k], 3) for k in DOFS}
+             for s, e in zip(sim, emulated)]
+    mean = {name: {k: float(np.mean([r["tracking_error_rms"][k] for r in runs])) for k in DOFS}
+            for name, runs in (("sim", sim), ("emulated", emulated))}
+    return {"per_pair": pairs,
+            "median": {k: round(float(np.median([p[k] for p in pairs])), 3) for k in DOFS},
+            "range": {k: [min(p[k] for p in pairs), max(p[k] for p in pairs)] for k in DOFS},
+            "of_means": {k: round(mean["emulated"][k] / mean["sim"][k], 3) for k in DOFS},
+            "mean_tracking_error_rms": {n: {k: round(v, 4) for k, v in m.items()} for n, m in mean.items()}}
+
+
+def compare_demo(pairs: int, seconds: float, settings: list[str]) -> int:
+    """``pairs`` × (in-process, emulated) with the same operator, duration and ``settings`` (demo flags)."""
     runs: dict[str, list[dict]] = {"sim": [], "emulated": []}
     for _ in range(pairs):
         for boards in ("sim", "emulated"):
-            runs[boards].append(_demo(boards, seconds))
+            runs[boards].append(_demo(boards, seconds, settings))
             print(boards, json.dumps(runs[boards][-1]), flush=True)
-    mean = {b: {k: round(float(np.mean([r["tracking_error_rms"][k] for r in rs])), 4) for k in ("T_mm", "R_deg", "B_deg")}
-            for b, rs in runs.items()}
     loads = [r["load_avg_1min"] for rs in runs.values() for r in rs]
-    print(json.dumps({"seconds": seconds, "pairs": pairs, "mean_tracking_error_rms": mean,
-                      "ratio_emulated_over_sim": {k: round(mean["emulated"][k] / mean["sim"][k], 3) for k in mean["sim"]},
+    print(json.dumps({"seconds": seconds, "pairs": pairs, "settings": settings,
+                      "ratio_emulated_over_sim": pair_ratios(runs["sim"], runs["emulated"]),
                       "dropped_total": {b: sum(sum(r["dropped"].values()) for r in rs) for b, rs in runs.items()},
                       "feeder_faults_total": {b: sum(r["feeder_fault_count"] for r in rs) for b, rs in runs.items()},
                       "load_avg_1min": [min(loads), max(loads)], "cpus": os.cpu_count()}, indent=2))
@@ -139,12 +159,19 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--budget", action="store_true", help="print the bandwidth budget table only")
     ap.add_argument("--demo", type=int, metavar="N", help="compare N demo runs on emulated boards with N in-process")
+    ap.add_argument("--rate-limit", action="store_true", help="--demo: both kinds run telecath demo --rate-limit")
+    ap.add_argument("--rt-priority", metavar="N", help="--demo: both kinds run telecath demo --rt-priority N (the "
+                    "sites' loops and, emulated, the board emulators SCHED_FIFO)")
+    ap.add_argument("--rt-io-priority", metavar="M", help="--demo: and --rt-io-priority M (the sites' other threads)")
     args = ap.parse_args()
     if args.budget:
         print(markdown_table())
         return 0
     if args.demo:
-        return compare_demo(args.demo, args.seconds)
+        settings = [*(["--rate-limit"] if args.rate_limit else []),
+                    *(["--rt-priority", args.rt_priority] if args.rt_priority else []),
+                    *(["--rt-io-priority", args.rt_io_priority] if args.rt_io_priority else [])]
+        return compare_demo(args.demo, args.seconds, settings)
     sys.setswitchinterval(0.0005)  # as the sites do: the reader thread gets the GIL promptly
     port = str(Path(tempfile.mkdtemp(prefix="telecath-bench-")) / "follower.tty")
     proc = start_emulator(port)

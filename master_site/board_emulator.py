@@ -25,7 +25,9 @@ class MasterBoard:
     """:class:`transport.serial.pty_board.BoardModel` of the master board around a simulated handle.
 
     ``make_device``: builds the handle at power-on (again after an unplug). The handle's clock
-    starts with the host's first frame, so a scripted operator starts when the site connects."""
+    starts with the host's first torque frame: a scripted operator starts when the master's loop
+    starts driving the handle (as the in-process scripted master starts at the loop's first tick),
+    not at the handshake and configuration read-back before it."""
 
     kind = BoardKind.MASTER
 
@@ -47,6 +49,9 @@ class MasterBoard:
 
     # ------------------------------------------------------------------ BoardModel
     def host_connected(self, now: float) -> None:
+        pass
+
+    def _start(self, now: float) -> None:
         if not self._started:
             self._started = True
             self.device.update(now)  # the handle's clock starts here
@@ -73,6 +78,7 @@ class MasterBoard:
         if isinstance(message, MasterTorque):
             if any(abs(d) > DUTY_FULL_SCALE for d in message.duty):
                 return [Error(request_seq=seq, code=ErrorCode.OUT_OF_RANGE, offending_type=message.TYPE, detail=0)]
+            self._start(now)
             scale = 1.0 if message.enable else 0.0
             self.device.servo_jf(Forces(*(scale * d / DUTY_FULL_SCALE * lim
                                           for d, lim in zip(message.duty, self.torque_limit))))

@@ -1,10 +1,16 @@
 """The master handle's board (the Mega: three encoders, the foot pedal, three reaction motors)
 over a serial line (docs/serial.md); implements :class:`~master_site.device.MasterDevice`.
 
-Positions are the board's encoder counts × each axis's count size (read back at connect);
-velocities the least-squares slope of the counts over the last 30 ms of the board's clock
-(:class:`EncoderVelocity`): a per-tick difference is one count per ms or nothing, which no low-pass
-makes a speed. Forces go out as motor duty, a fraction of each motor's torque limit.
+Positions are the board's encoder counts × each axis's count size (read back at connect), through
+the master's encoder estimator (:class:`master_site.encoder.EncoderFit`, the simulated handle's
+too): per axis the least-squares line through the last 30 ms of the board's clock. Its slope is the
+velocity (a per-tick difference is one count per ms or nothing, which no low-pass makes a speed);
+the line at the board time of the host's tick is the position. So the handle is read where it is at
+the tick, between counts, and not where it was when its last state left the board: a state that
+reached the host a few ms late (a loaded host, USB frames delivering two states at once or none)
+does not make the next command jump, which the follower would drop as an implied over-speed. The
+line is followed at most ``MAX_EXTRAPOLATION_S`` past the newest state. Forces go out as motor
+duty, a fraction of each motor's torque limit.
 
 Safety: while the link is down or stale the pedal reads released, so the master core leaves
 ENGAGED (CLUTCH: no commands, the follower's watchdog holds it). After a reconnection the pedal
@@ -14,70 +20,29 @@ counts as pressed only once it has been seen released: a fresh press, a new enga
 from __future__ import annotations
 
 import math
-from collections import deque
 
-
+from master_site.encoder import EncoderFit
 from master_site.haptic_device import MASTER_AXES
 from telecath.core.coupling import FORCE_SI, POSITION_SI
 from telecath.core.errors import UserError
 from telecath.core.joints import Forces, Joints
 from telecath.core.status import SerialLinkStatus
 from transport.serial.messages import DUTY_FULL_SCALE, AxisConfig, BoardKind, ConfigGet, MasterState, MasterTorque
-from transport.serial.board_clock import BoardClock
+from transport.serial.board_clock import BoardClock, BoardTimeEstimate
 from transport.serial.port import BoardRefused, BoardTimeout, PortSpec, SerialLink
 
 FLAG = "--master-device"
 AXIS_NAMES = ("T", "R", "B")
 COUNT_SIZE_TOLERANCE = 1e-6
 CONFIG_READ_RETRIES = 3  # a read-back lost to a corrupted frame is asked again (the read changes nothing)
+MAX_EXTRAPOLATION_S = 0.020  # the encoder line is followed this far past the newest state, no further
 # what the host expects of the Mega (the paper's tab:motors, master columns; master_site/haptic_device.py)
 EXPECTED_COUNT_SIZE = tuple(a.count / s for a, s in zip(MASTER_AXES, POSITION_SI))  # mm, deg, deg per count
 MOTOR_TORQUE_LIMIT = tuple(a.force_limit / s for a, s in zip(MASTER_AXES, FORCE_SI))  # N, mN·m, mN·m
 
 
-class EncoderVelocity:
-    """Velocity from quantized encoder positions: per axis, the least-squares slope of the positions
-    over the last ``window_s`` of board time (from the newest state the host saw at or before its
-    start, so the fit spans the window even when the host saw few states). A per-tick difference is one count per ms or nothing
-    (86 deg/s for one count of R), which a low-pass only smears; over a 30 ms line fit the count noise
-    is under 1 deg/s on R and 1 mm/s on T, at the price of a 15 ms lag (the slope is the window's
-    middle's).
-
-    ``update(t, q)``: board time (s) and positions (3 axes, units); returns the velocities (units/s)."""
-
-    def __init__(self, window_s: float = 0.030):
-        self.window_s = window_s
-        self._samples: deque[tuple[float, list[float]]] = deque()
-        self._last = [0.0, 0.0, 0.0]
-
-    def reset(self) -> None:
-        self._samples.clear()
-        self._last = [0.0, 0.0, 0.0]
-
-    def update(self, t: float, q: list[float]) -> list[float]:
-        samples = self._samples
-        if samples and t <= samples[-1][0]:
-            return self._last  # no newer board time: the same estimate
-        samples.append((t, q))
-        while len(samples) > 2 and samples[1][0] <= t - self.window_s:
-            samples.popleft()  # keep one sample at or before the window's start: a host that saw no state
-            # for a while still fits over the whole window, not over the last two states a ms apart
-        n = len(samples)
-        if n < 2:
-            return self._last
-        t_mean = sum(s[0] for s in samples) / n
-        dts = [s[0] - t_mean for s in samples]
-        spread = sum(d * d for d in dts)
-        velocity = []
-        for axis in range(len(q)):
-            q_mean = sum(s[1][axis] for s in samples) / n
-            velocity.append(sum(d * (s[1][axis] - q_mean) for d, s in zip(dts, samples)) / spread)
-        self._last = velocity
-        return velocity
-
-
 class SerialMasterDevice:
-    """The handle on its board; velocities from its encoder counts by :class:`EncoderVelocity`."""
+    """The handle on its board; position and velocity from its encoder counts by :class:`EncoderFit`."""
 
     def __init__(self, link: SerialLink, expected_count_size: tuple[float, ...] = EXPECTED_COUNT_SIZE):
         self.link = link
@@ -87,7 +52,8 @@ class SerialMasterDevice:
         self._armed = True  # the pedal counts; False after a reconnection until it is seen released
         self._state: MasterState | None = None
         self._clock = BoardClock()
-        self._velocity = EncoderVelocity()
+        self._board_time = BoardTimeEstimate()
+        self._fit = EncoderFit()
         self._q = [0.0, 0.0, 0.0]
         self._v = [0.0, 0.0, 0.0]
         self._pedal = False
@@ -136,18 +102,23 @@ class SerialMasterDevice:
             self._connection = link.connection
             self._armed = False
             self._clock = BoardClock()
-            self._velocity.reset()
+            self._board_time = BoardTimeEstimate()
+            self._fit.reset()
         latest = link.latest()
-        if latest is None or latest[0] is self._state:
+        if latest is None:
             return
-        state = latest[0]
-        self._state = state
-        q = [c * a.count_size for c, a in zip(state.counts, self.axes)]
-        self._v = self._velocity.update(self._clock.seconds(state.board_time_us), q)
-        self._q = q
-        self._pedal = bool(state.buttons & 1)
-        if not self._pedal:
-            self._armed = True
+        if latest[0] is not self._state:
+            state = latest[0]
+            self._state = state
+            t_board = self._clock.seconds(state.board_time_us)
+            self._board_time.observe(t_board, latest[1])
+            self._v = self._fit.update(t_board, [c * a.count_size for c, a in zip(state.counts, self.axes)])
+            self._pedal = bool(state.buttons & 1)
+            if not self._pedal:
+                self._armed = True
+        newest, at = self._fit.newest_t, self._board_time.board_time(link.clock())
+        if newest is not None and at is not None:
+            self._q = self._fit.position(min(max(at, newest), newest + MAX_EXTRAPOLATION_S))
 
     def close(self) -> None:
         self.link.send(MasterTorque(duty=(0, 0, 0), enable=0))
@@ -172,4 +143,4 @@ def device_from_spec(text: str) -> SerialMasterDevice:
         raise
 
 
-__all__ = ["EncoderVelocity", "SerialMasterDevice", "device_from_spec", "is_serial", "EXPECTED_COUNT_SIZE", "MOTOR_TORQUE_LIMIT"]
+__all__ = ["SerialMasterDevice", "device_from_spec", "is_serial", "EXPECTED_COUNT_SIZE", "MOTOR_TORQUE_LIMIT"]

@@ -12,13 +12,14 @@ from transport.serial.pty_board import BoardRuntime, LineFaults, PtyLine
 
 @contextlib.contextmanager
 def emulated(model, tmp_path: Path, faults: LineFaults = LineFaults(), name: str = "board"):
-    """Yield (runtime, link path, events) while ``model`` runs behind a pty linked at tmp_path/name."""
+    """Yield (runtime, link path, events) while ``model`` runs behind a pty linked at tmp_path/name;
+    each event's fields carry ``at``, when the board's thread reported it (time.monotonic)."""
     link = str(tmp_path / name)
     events: list[tuple[str, dict]] = []
     ready = threading.Event()
 
     def on_event(event, **fields):
-        events.append((event, fields))
+        events.append((event, {**fields, "at": time.monotonic()}))
         if event in ("ready", "replugged"):
             ready.set()
 
@@ -32,6 +33,11 @@ def emulated(model, tmp_path: Path, faults: LineFaults = LineFaults(), name: str
     finally:
         stop.set()
         thread.join(timeout=10.0)
+
+
+def event_time(events: list[tuple[str, dict]], name: str) -> float | None:
+    """When the board reported the first event ``name`` (None: not yet)."""
+    return next((fields["at"] for event, fields in events if event == name), None)
 
 
 def wait_until(condition, timeout_s: float, step=None) -> bool:

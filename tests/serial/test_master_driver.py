@@ -10,7 +10,7 @@ from master_site.board_emulator import MasterBoard
 from master_site.serial_device import EXPECTED_COUNT_SIZE, MOTOR_TORQUE_LIMIT, device_from_spec
 from telecath.core.errors import UserError
 from telecath.core.joints import Forces, Joints
-from tests.serial._support import emulated, wait_until
+from tests.serial._support import emulated, event_time, wait_until
 
 
 class HandHeldHandle:
@@ -72,15 +72,17 @@ def test_wrong_board_is_a_one_line_error(tmp_path):
 def test_unplug_releases_the_pedal_and_a_new_engage_needs_a_fresh_press(tmp_path):
     hand = HandHeldHandle()
     board = MasterBoard(lambda: hand)
-    with emulated(board, tmp_path) as (runtime, path, _):
+    with emulated(board, tmp_path) as (runtime, path, events):
         device = device_from_spec(f"serial:{path}")
         step = lambda: device.update(time.monotonic())  # noqa: E731
         try:
             assert wait_until(device.pedal_pressed, 5.0, step)
-            t_unplug = time.monotonic()
             runtime.unplug(0.8)
             assert wait_until(lambda: not device.pedal_pressed(), 5.0, step)
-            assert time.monotonic() - t_unplug < 0.1 + 1.0  # within the watchdog, with room for a loaded machine
+            released = time.monotonic()
+            # within the watchdog of the board's unplug (not of the request: the board's thread may be
+            # starved first), with room for a loaded machine
+            assert released - event_time(events, "unplugged") < 0.1 + 1.0
             assert wait_until(lambda: device.link.connection == 2, 20.0, step)
             assert wait_until(lambda: device.link_status(time.monotonic()).state_age_ms is not None, 5.0, step)
             deadline = time.monotonic() + 0.3
@@ -120,6 +122,7 @@ def test_the_handle_velocity_from_encoder_counts_stays_near_the_true_speed_and_u
             while time.monotonic() < t_end:
                 device.update(time.monotonic())
                 estimates.append(device.measured_jv())
+                device.servo_jf(Forces.ZERO)  # as the master's loop does every tick (the handle starts at the first)
                 time.sleep(0.001)  # a 1 kHz loop's pace, not a synchronization
         finally:
             device.close()
@@ -130,3 +133,28 @@ def test_the_handle_velocity_from_encoder_counts_stays_near_the_true_speed_and_u
         true, worst = getattr(RampingHandle.SPEED, axis), max(abs(x - getattr(RampingHandle.SPEED, axis)) for x in values)
         assert worst < 0.15 * true, (axis, true, min(values), max(values))  # the old estimate: -57 % to +66 %
         assert max(abs(x) for x in values) < getattr(limit, axis), axis
+
+
+def test_the_handle_reads_where_it_is_at_the_hosts_tick_between_counts(tmp_path):
+    """The raw count is up to half a count off the handle and, at the host's tick, a state's way up and
+    the board tick's age behind it: at 15 mm/s, 37 and 30 deg/s about a third of a count on T and B. The
+    encoder line at the board time of the tick reads closer than a tenth of a count, median."""
+    with emulated(MasterBoard(RampingHandle), tmp_path) as (runtime, path, _):
+        device = device_from_spec(f"serial:{path}")
+        try:
+            errors = []
+            t_end = time.monotonic() + 3.0
+            while time.monotonic() < t_end:
+                device.update(time.monotonic())
+                truth = RampingHandle.SPEED.scaled(Joints(*(runtime.board_time(),) * 3))  # the board's clock now
+                errors.append([abs(m - t) / c for m, t, c in zip(device.measured_js().as_tuple(), truth.as_tuple(),
+                                                                 EXPECTED_COUNT_SIZE)])
+                device.servo_jf(Forces.ZERO)  # as the master's loop does every tick (the handle starts at the first)
+                time.sleep(0.001)  # a 1 kHz loop's pace, not a synchronization
+        finally:
+            device.close()
+    settled = errors[len(errors) // 3:]
+    assert len(settled) > 200
+    for i, axis in enumerate(("T", "R", "B")):
+        median = sorted(e[i] for e in settled)[len(settled) // 2]
+        assert median < 0.1, (axis, median)

@@ -1,4 +1,5 @@
-"""The boards' 32-bit microsecond clock (``board_time_us`` in every state) unwrapped to seconds."""
+"""The boards' 32-bit microsecond clock (``board_time_us`` in every state) unwrapped to seconds, and
+estimated at a host time."""
 
 from __future__ import annotations
 
@@ -17,4 +18,32 @@ class BoardClock:
         return (self._wraps * (1 << 32) + board_us) * 1e-6
 
 
-__all__ = ["BoardClock"]
+class BoardTimeEstimate:
+    """The board's clock as seen from the host: host arrival time minus board time of each state,
+    the smallest over the last one to two ``window_s`` (the quickest way up the line; renewed, as a
+    board's crystal drifts against the host's by tens of ppm). ``board_time(host_s)`` is then the
+    board time of host time ``host_s``, early by that quickest way up (tens of µs on a pty)."""
+
+    def __init__(self, window_s: float = 1.0):
+        self.window_s = window_s
+        self._offset: float | None = None  # this window's smallest (host - board)
+        self._previous: float | None = None  # the last window's
+        self._window_end: float | None = None
+
+    def observe(self, board_s: float, host_s: float) -> None:
+        offset = host_s - board_s
+        if self._window_end is None or host_s >= self._window_end:
+            self._previous, self._offset = self._offset, offset
+            self._window_end = host_s + self.window_s
+        elif offset < self._offset:
+            self._offset = offset
+
+    def board_time(self, host_s: float) -> float | None:
+        """The board time at host time ``host_s``; None before the first state."""
+        if self._offset is None:
+            return None
+        offset = self._offset if self._previous is None else min(self._offset, self._previous)
+        return host_s - offset
+
+
+__all__ = ["BoardClock", "BoardTimeEstimate"]

@@ -213,24 +213,31 @@ class SerialLink:
         """Send and wait for the response that names this frame's seq (an Error raises BoardRefused).
 
         ``retries``: for a read that may be repeated (a configuration read-back, a ping), send it again
-        this many times when no answer came: on a noisy line a corrupted request or reply is lost."""
+        this many times when no answer came in ``timeout_s``: on a noisy line a corrupted request or
+        reply is lost. The answer to any of the attempts is taken (on a loaded host one may come just
+        after its attempt's time ran out)."""
+        asked: set[int] = set()
         for attempt in range(retries + 1):
             try:
-                return self._request_once(message, timeout_s)
+                return self._request_once(message, timeout_s, asked)
             except BoardTimeout:
                 if attempt == retries or self._closed:
+                    if attempt:
+                        raise BoardTimeout(f"{type(message).__name__}: no answer to {attempt + 1} tries of "
+                                           f"{timeout_s:g} s each") from None
                     raise
         raise AssertionError("unreachable")
 
-    def _request_once(self, message: Message, timeout_s: float) -> Message:
+    def _request_once(self, message: Message, timeout_s: float, asked: set[int]) -> Message:
         with self._cond:
             seq = self.send(message)
             if seq is None:
                 raise BoardTimeout(f"{type(message).__name__}: the port is down")
+            asked.add(seq)
             deadline = self.clock() + timeout_s
             while True:
                 for reply in self._responses:
-                    if reply.request_seq == seq:
+                    if reply.request_seq in asked:
                         self._responses.remove(reply)
                         if isinstance(reply, Error):
                             raise BoardRefused(reply)

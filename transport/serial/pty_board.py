@@ -317,11 +317,13 @@ class BoardRuntime:
                 self._receive()
                 now = self.clock()
                 if now >= next_tick:
-                    self._count_gap(now)
-                    self._send(self.model.tick(now - self._t0))
-                    next_tick += period
                     if now - next_tick > 20 * period:  # far behind (a stall): no burst of catch-up ticks
-                        next_tick = now + period
+                        next_tick = now
+                    self._count_gap(now)
+                    # at its scheduled time, as a board's timer interrupt ticks: the model's fixed-step
+                    # grid stays on the schedule (a woken-late tick would repeat or skip a step)
+                    self._send(self.model.tick(max(next_tick - self._t0, 0.0)))
+                    next_tick += period
                 wait = next_tick - self.clock()
                 if wait > 0:
                     select.select([self.line.master], [], [], wait)
