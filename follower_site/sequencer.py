@@ -100,7 +100,8 @@ class SequencerConfig:
 
 
 class Axis(msgspec.Struct, frozen=True):
-    """A reference trajectory sample: position, velocity, acceleration."""
+    """A reference at a tick: position and velocity then, and the acceleration held from then on (the
+    board extrapolates with it until the next tick, for at most its window: see ``coast``)."""
 
     p: float = 0.0
     v: float = 0.0
@@ -146,39 +147,41 @@ class SequencerOutput(msgspec.Struct, frozen=True):
 
 
 # --------------------------------------------------------------------------- reference generation
-def track(axis: Axis, target: float, vmax: float, amax: float, dt: float) -> Axis:
-    """One step of a velocity- and acceleration-limited move towards ``target`` (brakes in time).
+# A reference is C1 by construction: each tick starts from where the board's extrapolation has the
+# target (``coast``: position and velocity), and only chooses the acceleration the board holds from
+# now on. The host and the board therefore never disagree about position or velocity, and every drive
+# follows the same continuous reference with its feed-forward (v + tau * a), whatever its lag.
+LAND_EPS = 1e-9  # mm or deg: this close to the target, with no speed to speak of, the reference is on it
+LAND_SPEED = 1e-6  # mm/s or deg/s
 
-    ``a`` is the acceleration of the step just made: the board extrapolates with it (and ``v``)
-    until the next host tick.
+
+def steer(axis: Axis, target: float, vmax: float, amax: float, horizon: float) -> Axis:
+    """``axis`` (position and velocity now) with the acceleration to hold from now towards ``target``.
+
+    The board holds that acceleration until the next tick or for ``horizon`` s (its extrapolation
+    window), then brakes at ``amax``. It is chosen so that after ``horizon`` s the reference is on the
+    braking curve (never above it: it can always stop on the target) and under ``vmax``; close to the
+    target, the constant deceleration that comes to rest exactly on it. A continuous function of the
+    state: no chatter between ticks, whatever their interval.
     """
-    if dt <= 0:
-        return axis
-    p, v = _track_step(axis.p, axis.v, target, vmax, amax, dt)
-    if p == target and v == 0.0:
-        return Axis(p, 0.0, 0.0)
-    return Axis(p, v, (v - axis.v) / dt)
-
-
-def _track_step(p: float, v: float, target: float, vmax: float, amax: float, dt: float) -> tuple[float, float]:
+    p, v = axis.p, axis.v
     e = target - p
-    step_a = amax * dt
-    if abs(e) <= 0.5 * step_a * dt and abs(v) <= step_a:
-        return target, 0.0
-    # the speed from which braking at amax, one step at a time, stops exactly at the target
-    m = (math.sqrt(1.0 + 8.0 * abs(e) / (step_a * dt)) - 1.0) / 2.0
-    v_des = math.copysign(min(vmax, m * step_a), e)
-    v_new = v + min(max(v_des - v, -step_a), step_a)
-    p_new = p + v_new * dt
-    if (target - p_new) * e < 0 and abs(v_new) <= 2 * step_a:  # crossed the target at crawl speed: land on it
-        return target, 0.0
-    return p_new, v_new
+    if abs(e) <= LAND_EPS and abs(v) <= LAND_SPEED:
+        return Axis(target, 0.0, 0.0)
+    sign = math.copysign(1.0, e) if e != 0.0 else -math.copysign(1.0, v)
+    d, u = sign * e, sign * v  # distance to go (>= 0), speed towards the target
+    if u > 0.0 and 2.0 * d <= u * horizon:  # it can come to rest on the target within the horizon
+        alpha = -u * u / (2.0 * d) if d > 0.0 else -amax
+    else:  # the speed x after the horizon on the braking curve: x^2 = 2 amax (d - horizon (u + x) / 2)
+        c = amax * horizon
+        x = 0.5 * (math.sqrt(c * c + 4.0 * amax * (2.0 * d - horizon * u)) - c)
+        alpha = (min(x, vmax) - u) / horizon
+    return Axis(p, v, sign * min(max(alpha, -amax), amax))
 
 
-def stopping_point(axis: Axis, amax: float, dt: float) -> float:
-    """Where ``track`` comes to rest braking at ``amax`` from now on (its discrete profile)."""
-    speed = abs(axis.v)
-    return axis.p + math.copysign(max(0.0, speed * speed / (2.0 * amax) - 0.5 * speed * dt), axis.v)
+def stopping_point(axis: Axis, amax: float) -> float:
+    """Where the reference comes to rest braking at ``amax`` from now on."""
+    return axis.p + axis.v * abs(axis.v) / (2.0 * amax)
 
 
 def coast(axis: Axis, tau: float, extrapolation_s: float, decel: float) -> Axis:
@@ -442,17 +445,12 @@ def resume(s: SequencerState, t: float) -> SequencerState:
 
 
 def step(s: SequencerState, r: McuReading, target: Joints, cfg: SequencerConfig) -> tuple[SequencerState, SequencerOutput]:
-    """Advance to the reading's time: check, run the phase, move the references, emit drive targets."""
+    """Advance to the reading's time: check, run the phase, steer the references, emit drive targets."""
     dt = max(0.0, r.t - s.t)
-    if dt > cfg.extrapolation_s:  # a late tick: the board has coasted the references meanwhile
-        a = cfg.max_accel
+    s = _coast_all(s, dt, cfg)
+    if dt > cfg.extrapolation_s:  # a stalled host saw nothing meanwhile: the gap counts against no timeout or dwell
         away = dt - cfg.extrapolation_s
-        # A stalled host saw nothing meanwhile: the gap counts against no phase's timeout or dwell.
-        s = _replace(s, T=coast(s.T, dt, cfg.extrapolation_s, a.T_mm), R=coast(s.R, dt, cfg.extrapolation_s, a.R_deg),
-                     B=coast(s.B, dt, cfg.extrapolation_s, a.B_deg),
-                     cart=coast(s.cart, dt, cfg.extrapolation_s, cfg.cart_accel), since=s.since + away,
-                     still_since=None if s.still_since is None else s.still_since + away)
-        dt = cfg.extrapolation_s
+        s = _replace(s, since=s.since + away, still_since=None if s.still_since is None else s.still_since + away)
     target = cfg.limits.clamp(target)
     s = _update_anchors(s, r)
     strain = strain_estimate(s, r)
@@ -467,36 +465,49 @@ def step(s: SequencerState, r: McuReading, target: Joints, cfg: SequencerConfig)
             nxt = PHASES[s.phase].run(s, r, target, cfg)
             if nxt != s.phase:
                 s = _transition(s, nxt, r, target, cfg)
-    s = _move(s, target, dt, cfg)
+    s = _steer_all(s, target, cfg)
     return s, _output(s)
 
 
-def _move(s: SequencerState, target: Joints, dt: float, cfg: SequencerConfig) -> SequencerState:
+def _coast_all(s: SequencerState, dt: float, cfg: SequencerConfig) -> SequencerState:
+    """The references where the board's extrapolation has taken them ``dt`` s after the last tick: each
+    tick plans on from there, so position and velocity never step at an update (on time or late)."""
+    if dt <= 0.0:
+        return s
+    a, ext = cfg.max_accel, cfg.extrapolation_s
+    T = coast(s.T, dt, ext, a.T_mm)
+    cart = Axis(s.couple_cart0 + (T.p - s.couple_T0), T.v, T.a) if s.coupled else \
+        coast(s.cart, dt, ext, cfg.cart_accel)
+    return _replace(s, T=T, R=coast(s.R, dt, ext, a.R_deg), B=coast(s.B, dt, ext, a.B_deg), cart=cart)
+
+
+def _steer_all(s: SequencerState, target: Joints, cfg: SequencerConfig) -> SequencerState:
     vmax, amax = cfg.limits.max_speed, cfg.max_accel
+    horizon = cfg.extrapolation_s
     phase = s.phase
     cart_accel = cfg.cart_accel
     if phase == Phase.HOLD:
         k = cfg.hold_decel_factor
         amax = Joints(amax.T_mm * k, amax.R_deg * k, amax.B_deg * k)
         cart_accel *= k
-        goal_T = stopping_point(s.T, amax.T_mm, dt)
-        goal_R = stopping_point(s.R, amax.R_deg, dt)
-        goal_B = stopping_point(s.B, amax.B_deg, dt)
+        goal_T = stopping_point(s.T, amax.T_mm)
+        goal_R = stopping_point(s.R, amax.R_deg)
+        goal_B = stopping_point(s.B, amax.B_deg)
     else:
-        goal_T = _drive_goal(s, target, cfg) if phase == Phase.DRIVE else stopping_point(s.T, amax.T_mm, dt)
+        goal_T = _drive_goal(s, target, cfg) if phase == Phase.DRIVE else stopping_point(s.T, amax.T_mm)
         goal_R, goal_B = target.R_deg, target.B_deg
     lo, hi = cfg.limits.lower, cfg.limits.upper
     goal_T = min(max(goal_T, lo.T_mm), hi.T_mm)
-    T = track(s.T, goal_T, vmax.T_mm, amax.T_mm, dt)
-    R = track(s.R, min(max(goal_R, lo.R_deg), hi.R_deg), vmax.R_deg, amax.R_deg, dt)
-    B = track(s.B, min(max(goal_B, lo.B_deg), hi.B_deg), vmax.B_deg, amax.B_deg, dt)
+    T = steer(s.T, goal_T, vmax.T_mm, amax.T_mm, horizon)
+    R = steer(s.R, min(max(goal_R, lo.R_deg), hi.R_deg), vmax.R_deg, amax.R_deg, horizon)
+    B = steer(s.B, min(max(goal_B, lo.B_deg), hi.B_deg), vmax.B_deg, amax.B_deg, horizon)
     if s.coupled:
         cart = Axis(s.couple_cart0 + (T.p - s.couple_T0), T.v, T.a)
     elif phase == Phase.CART_RETURN:
-        cart = track(s.cart, s.return_to, cfg.cart_return_speed, cfg.cart_accel, dt)
+        cart = steer(s.cart, s.return_to, cfg.cart_return_speed, cfg.cart_accel, horizon)
     else:
-        cart = track(s.cart, min(max(stopping_point(s.cart, cart_accel, dt), 0.0), cfg.stroke_mm),
-                     cfg.cart_return_speed, cart_accel, dt)
+        cart = steer(s.cart, min(max(stopping_point(s.cart, cart_accel), 0.0), cfg.stroke_mm),
+                     cfg.cart_return_speed, cart_accel, horizon)
     still_since, still_goal = s.still_since, s.still_goal
     if phase == Phase.DRIVE:
         goal = _drive_goal(s, target, cfg)
@@ -522,5 +533,5 @@ def grippers_holding(reading: McuReading) -> int:
 
 
 __all__ = ["Phase", "TRANSITIONS", "PHASES", "PhaseSpec", "SequencerConfig", "SequencerState", "SequencerOutput",
-           "Axis", "track", "stopping_point", "strain_estimate", "initial_state", "step", "hold", "resume",
+           "Axis", "steer", "coast", "stopping_point", "strain_estimate", "initial_state", "step", "hold", "resume",
            "grippers_holding"]

@@ -1,5 +1,7 @@
 """The grip-insert-release sequencer, driving the simulated board, checked against the plant's truth."""
 
+import itertools
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -112,20 +114,32 @@ def test_transition_table_and_phase_specs_cover_every_phase():
         assert seq.PHASES[phase].timeout(None, cfg) > 0
 
 
-@settings(max_examples=100, deadline=None)
-@given(p=st.floats(-100, 100), v=st.floats(-30, 30), target=st.floats(-100, 100), dt=st.floats(0.0005, 0.005))
-def test_track_respects_its_limits_and_lands_on_the_target(p, v, target, dt):
-    axis = seq.Axis(p, v)
-    vmax, amax = 30.0, 1000.0
-    steps = int((abs(target - p) / vmax + 2 * vmax / amax + 0.1) / dt) + 10  # time to get there, and then some
-    for _ in range(steps):
-        nxt = seq.track(axis, target, vmax, amax, dt)
-        assert abs(nxt.v) <= vmax + 1e-9
-        assert abs(nxt.v - axis.v) <= amax * dt + 1e-9 or (nxt.p == target and nxt.v == 0.0)
+@settings(max_examples=40, deadline=None)
+@given(p=st.floats(-5, 5), v=st.floats(-30, 30), target=st.floats(-5, 5),
+       ticks=st.lists(st.floats(0.0005, 0.06), min_size=1, max_size=12))
+def test_steered_references_are_continuous_respect_their_limits_and_land_on_the_target(p, v, target, ticks):
+    """Host ticks at any interval: each starts from where the board's extrapolation has the reference
+    (position and velocity never step), keeps speed and acceleration within their limits, never
+    passes a target it can stop on (also between ticks, braking after the window), and lands on it."""
+    vmax, amax, ext = 30.0, 1000.0, 0.005
+    axis = seq.steer(seq.Axis(p, v), target, vmax, amax, ext)
+    can_stop = (target - p) * v <= 0 or v * v / (2 * amax) + abs(v) * ext <= abs(target - p)
+    for k in range(2000):  # 10 mm at 60 ms ticks: 400
+        dt = ticks[k % len(ticks)]
+        if can_stop:
+            for frac in (0.25, 0.5, 0.75):  # between ticks too
+                between = seq.coast(axis, frac * dt, ext, amax)
+                assert (between.p - target) * (p - target) >= -1e-9, (k, between, target)
+        moved = seq.coast(axis, dt, ext, amax)
+        nxt = seq.steer(moved, target, vmax, amax, ext)
+        landed = nxt.p == target and nxt.v == 0.0 and nxt.a == 0.0
+        assert (nxt.p, nxt.v) == (moved.p, moved.v) or (landed and abs(moved.p - target) <= seq.LAND_EPS
+                                                        and abs(moved.v) <= seq.LAND_SPEED), (k, moved, nxt)
+        assert abs(nxt.v) <= vmax + 1e-9 and abs(nxt.a) <= amax + 1e-9, (k, nxt)
         axis = nxt
-        if axis.p == target and axis.v == 0.0:
+        if landed:
             break
-    assert axis.p == target and axis.v == 0.0
+    assert axis.p == target and axis.v == 0.0, axis
 
 
 # --------------------------------------------------------------------------- hand over hand
@@ -203,17 +217,14 @@ def test_reversals_mid_stroke_keep_the_cart_synchronized(segments):
         assert run.dev.measured_js().T_mm == pytest.approx(segments[-1][1], abs=0.02)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "product bug (docs/follower.md, issue 13): host ticks of 4-7 ms past the board's 5 ms extrapolation "
-    "step the drives' targets at every update; the handler's stepper (1 ms lag) answers at once, the cart's "
-    "N20 (8 ms) lags, and the shaft between them takes 0.34-0.47 mm: desync:translation"))
 @pytest.mark.parametrize("tick_ms", [(4.0, 7.0)])
 def test_a_host_ticking_late_and_irregularly_keeps_the_shaft_synchronized(tick_ms):
     """A loaded host ticks every 4-7 ms instead of 1 (seen on a 2-core box under CPU load, where the
-    feeder desynced within half a second): the handler's fast stepper and the cart's slow N20 must
-    not drift apart on the shaft while they insert together, hand over hand."""
-    faults, worst, regrips = _sweep_hand_over_hand(lambda rng: rng.uniform(*tick_ms) * 1e-3)
-    assert faults == [] and worst < MAX_STRAIN_MM / 2, (faults, worst)
+    feeder desynced within half a second, 0.34-0.47 mm): the handler's fast stepper and the cart's slow
+    N20 must not drift apart on the shaft while they insert together, hand over hand. Each tick plans
+    on from the board's extrapolated targets, so no update steps their velocity (sequencer.steer)."""
+    faults, worst, regrips = _sweep_hand_over_hand(lambda rng: rng.uniform(*tick_ms) * 1e-3, duration_s=5.0)
+    assert faults == [] and worst < MAX_STRAIN_MM / 4, (faults, worst)
     assert regrips >= 2
 
 
@@ -222,6 +233,38 @@ def test_a_host_at_1_khz_keeps_the_shaft_synchronized_hand_over_hand():
     faults, worst, regrips = _sweep_hand_over_hand(lambda rng: 1e-3)
     assert faults == [] and worst < MAX_STRAIN_MM / 4, (faults, worst)
     assert regrips >= 2
+
+
+# A host's ticks: runs at one interval (1-60 ms, jittered by up to ±50 %), each ended by a stall of up to 200 ms.
+host_run = st.tuples(st.floats(0.001, 0.060), st.floats(0.0, 0.5), st.integers(1, 60), st.floats(0.0, 0.2))
+SIMULATED_S = 1.6  # per example (the board's 1 kHz ticks are the cost), then 0.2 s back at 1 kHz
+
+
+@settings(max_examples=8, deadline=None)
+@given(runs=st.lists(host_run, min_size=1, max_size=8), period_s=st.floats(0.8, 3.0), seed=st.integers(0, 2**16))
+def test_any_host_tick_sequence_keeps_the_shaft_synchronized(runs, period_s, seed):
+    """Host ticks of any interval from 1 to 60 ms, irregular, with stalls up to 200 ms and returns to
+    1 kHz: while an operator strokes back and forth faster than the speed limit (short stroke: coupled
+    drives and re-grips), the shaft's true strain stays under a third of the 0.3 mm fault and the
+    twist under a third of the 2 deg one, and the feeder reports no fault."""
+    rng = np.random.default_rng(seed)
+    dev = device(stroke_mm=12.0)
+    start = dev.measured_js()
+    w = 2 * np.pi / period_s
+    ticks = []
+    for interval, jitter, count, stall in runs:
+        ticks += [interval * (1.0 + jitter * rng.uniform(-1, 1)) for _ in range(count)] + ([stall] if stall else [])
+    ticks = [t for t in itertools.accumulate(ticks) if t < SIMULATED_S] or [0.001]
+    ticks += [ticks[-1] + 0.001 * k for k in range(1, 201)]  # back at 1 kHz: it settles
+    worst_strain, worst_twist = 0.0, 0.0
+    for t in ticks:
+        dev.update(t)
+        dev.servo_jp(Joints(start.T_mm + 12.0 * (1 - np.cos(w * t)), start.R_deg + 60.0 * np.sin(w * t), 0.0))
+        dev.write(t)
+        truth = dev.mcu.truth()
+        worst_strain, worst_twist = max(worst_strain, abs(truth.strain_mm)), max(worst_twist, abs(truth.twist_deg))
+        assert dev.faults() == [], (t, dev.faults(), worst_strain)
+    assert worst_strain < MAX_STRAIN_MM / 3 and worst_twist < MAX_TWIST_DEG / 3, (worst_strain, worst_twist)
 
 
 def _sweep_hand_over_hand(tick, duration_s: float = 12.0) -> tuple[list[str], float, int]:
