@@ -421,7 +421,11 @@ def _control_row(control: dict) -> str:
     return (f"{control['mode']} ({tip['state']}): tracker {tracker['source']} {tracker['measured_rate_hz']:g} Hz, "
             f"last sample {tracker['age_ms']} ms old, {tracker['dropped']} of {tracker['samples']} lost; "
             f"{tip['fallbacks']} open-loop fallbacks, {tip['tracker_lost']} tracker_lost HOLDs; "
-            f"|target - tracked tip| {tip['error_cm']} cm")
+            f"|target - tracked tip| {_cm(tip['error_cm'])}")
+
+
+def _cm(value: float | None) -> str:
+    return "- (no fresh sample)" if value is None else f"{value:.3f} cm"
 
 
 def _newtons(value) -> str:
