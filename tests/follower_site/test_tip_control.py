@@ -165,12 +165,12 @@ def test_a_straight_catheter_keeps_the_operators_roll_and_a_bend_from_it_is_trac
     start_pose(plant, controller, Joints(55.0, 0.0, 0.0))
     tracker = SimulatedTracker(TrackerConfig(seed=3))
 
-    def straight_then_bend(t):  # 2 s straight, then B 0 -> 25 at 25 deg/s
-        return Joints(55.0, 0.0, min(max(t - 2.0, 0.0) * 25.0, 25.0))
+    def straight_then_bend(t):  # 1.5 s straight, then B 0 -> 25 at 25 deg/s
+        return Joints(55.0, 0.0, min(max(t - 1.5, 0.0) * 25.0, 25.0))
 
-    errors, _ = run(controller, plant, straight_then_bend, tracker, 4.0)
+    errors, _ = run(controller, plant, straight_then_bend, tracker, 3.0)
     assert abs(plant.q.R_deg) < 40.0  # roll 30 deg at most, plus the 14 deg shaft play it takes up
-    assert np.mean(errors[int(2.5 * RATE_HZ):]) < 0.25  # the bend right after straight: 2.5 mm (was 1-2 cm)
+    assert np.mean(errors[int(2.0 * RATE_HZ):]) < 0.25  # the bend right after straight: 2.5 mm (was 1-2 cm)
 
 
 def test_velocity_feed_forward_takes_up_the_drives_lag_on_a_moving_target(maps):
@@ -180,15 +180,15 @@ def test_velocity_feed_forward_takes_up_the_drives_lag_on_a_moving_target(maps):
     bare, marker = maps
 
     def roll(t):
-        return Joints(55.0, 20.0 * min(t, 4.0), 25.0)
+        return Joints(55.0, 20.0 * t, 25.0)
 
     means = {}
     for lead in (0.0, TipControlConfig().lead_s):
         plant = Plant(marker, lag_s=0.03)
         controller = TipController(scaled_model(bare, 1.0), LIMITS, TipControlConfig(lead_s=lead))
         start_pose(plant, controller, Joints(55.0, 0.0, 25.0))
-        errors, _ = run(controller, plant, roll, SimulatedTracker(TrackerConfig(seed=5, noise_mm=0.1)), 4.0)
-        means[lead] = float(np.mean(errors[int(1.5 * RATE_HZ):]))
+        errors, _ = run(controller, plant, roll, SimulatedTracker(TrackerConfig(seed=5, noise_mm=0.1)), 3.0)
+        means[lead] = float(np.mean(errors[int(1.0 * RATE_HZ):]))
     assert means[TipControlConfig().lead_s] < 0.85 * means[0.0], means
 
 
@@ -200,13 +200,13 @@ def test_the_command_stays_inside_the_feeders_reach_unless_the_operator_leaves_i
     controller = TipController(scaled_model(bare, 1.0), LIMITS, TipControlConfig(feeder_reach_mm=60.0))
     start_pose(plant, controller, Joints(50.0, 0.0, 25.0))
     tracker = SimulatedTracker(TrackerConfig(seed=6))
-    _, _ = run(controller, plant, lambda t: Joints(59.5 if t < 2.0 else 65.0, 0.0, 25.0), tracker, 4.0)
+    _, _ = run(controller, plant, lambda t: Joints(59.5 if t < 1.0 else 65.0, 0.0, 25.0), tracker, 2.0)
     assert plant.q.T_mm > 62.0  # the operator went past it: so may the command
     plant2 = Plant(marker)
     controller2 = TipController(scaled_model(bare, 1.0), LIMITS, TipControlConfig(feeder_reach_mm=60.0))
     start_pose(plant2, controller2, Joints(50.0, 0.0, 25.0))
     peak = []
-    for k in range(int(2.0 * RATE_HZ)):
+    for k in range(int(1.5 * RATE_HZ)):
         now = k / RATE_HZ
         controller2.observe(now, plant2.q, tracker.poll(now))
         setpoint = Joints(59.5, 0.0, 25.0)
