@@ -306,7 +306,11 @@ class RodWorkerProcess:
 STALE_AFTER_S = 8 * ROD_DT_S  # 40 ms: a rod sample this old (or a failed step) hands the loads to the tip map
 FRESH_BELOW_S = 4 * ROD_DT_S  # 20 ms: ... and the rod takes them back once its samples stay this fresh
 RETURN_AFTER_S = 0.1  # ... for this long (hysteresis: a busy host does not flip between the two)
-BLEND_S = 0.01  # the loads cross-fade between rod and tip map over this time (no step in the sensed force)
+# The loads cross-fade between rod and tip map over this time. In contact the two disagree (a bent rod
+# against the rigid map: 0.2 N against 1 N at 1 mm), and a fast cross-fade moves the hold like a step:
+# in lockstep with an 80 ms stall of the rod every second, 10 ms and 250 ms fades left the hold
+# unstable (1.0 and 0.65 mm late oscillation), 1 s kept it stable (0.07 mm; 0.99 felt/sensed unstalled).
+BLEND_S = 1.0
 
 
 class Handover:
@@ -371,7 +375,9 @@ class RodLoadEstimate:
     @staticmethod
     def _at(entry: tuple, shaft_T_mm: float) -> tuple[float, float]:
         sample, _arrived, slope = entry
-        return (sample["base_force_axial_n"] + slope * (shaft_T_mm - sample["T_mm"]), sample["base_torque_axial_mnm"])
+        force = sample["base_force_axial_n"]
+        # extrapolated, the wall may push less but never pull (a shaft drawn back leaves the wall)
+        return min(force + slope * (shaft_T_mm - sample["T_mm"]), max(force, 0.0)), sample["base_torque_axial_mnm"]
 
     def loads(self, now: float, shaft_T_mm: float) -> tuple[float, float]:
         """(axial force N, axial torque mN·m) at the rod's base now; (0, 0) before any sample."""

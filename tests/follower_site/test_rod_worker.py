@@ -40,7 +40,7 @@ def test_live_catheter_takes_the_rod_once_fresh_and_falls_back_to_the_tip_map_co
     for i in range(150):  # fresh for RETURN_AFTER_S (100 ms) before the rod takes over
         t = i * 1e-3
         catheter.loads(t, q, Joints.ZERO)
-    assert catheter.source == SOURCE_ROD_MODEL and catheter.handover.weight == 1.0
+    assert catheter.source == SOURCE_ROD_MODEL and 0.0 < catheter.handover.weight < 1.0  # fading in
     assert catheter.centerline_cm().shape == (catheter.node_count, 3)
 
     def fail(*args):
@@ -117,33 +117,32 @@ class _FakeRod:
 def test_the_sensed_force_never_steps_when_the_rod_goes_stale_and_comes_back():
     """The rod says -0.5 N, the rigid tip map (3 mm into a 1000 N/m wall) -3 N: a hand-over either way
     ramps the load over the blend time instead of jumping 2.5 N, and the rod's samples between are
-    joined, not stepped."""
+    joined, not stepped; a short stall of the rod barely moves the load."""
     env = vessel_environment(7.0, 1000.0)
     catheter = live_catheter(env, rod="off")
     rod = catheter.rod = _FakeRod()
     q = Joints(10.0, 0.0, 0.0)
     forces, t = [], 0.0
 
-    def tick(sample_age=None):
+    def run(seconds, sample_age=None):
         nonlocal t
-        t += 1e-3
-        if sample_age is not None and round(t * 1e3) % 5 == 0:
-            rod.emit(t - sample_age, 10.0, -0.5)
-        forces.append(catheter.loads(t, q, Joints.ZERO).T_n)
+        for _ in range(int(round(seconds * 1e3))):
+            t += 1e-3
+            if sample_age is not None and round(t * 1e3) % 5 == 0:
+                rod.emit(t - sample_age, 10.0, -0.5)
+            forces.append(catheter.loads(t, q, Joints.ZERO).T_n)
 
-    for _ in range(30):
-        tick()  # no rod sample yet: the map
+    run(0.03)  # no rod sample yet: the map
     map_force = forces[-1]
     assert map_force == pytest.approx(-3.0, abs=0.1)
-    for _ in range(300):
-        tick(sample_age=0.008)
+    run(0.1 + BLEND_S + 0.05, sample_age=0.008)
     assert catheter.source == SOURCE_ROD_MODEL and forces[-1] == pytest.approx(-0.5, abs=0.01)
-    for _ in range(100):
-        tick()  # the worker stalls: its last sample ages past the limit
+    run(0.08)  # a stall of 80 ms: the map takes over, counted, but the load has moved little
     assert catheter.source == SOURCE_TIP_MAP and catheter.fallbacks == 1
+    assert abs(forces[-1] - (-0.5)) < 2.5 * 0.05 / BLEND_S + 0.01
+    run(BLEND_S + 0.05)  # the worker stays stalled: all the way to the map
     assert forces[-1] == pytest.approx(map_force, abs=1e-6)
-    for _ in range(300):
-        tick(sample_age=0.008)
+    run(0.1 + BLEND_S + 0.05, sample_age=0.008)
     assert catheter.source == SOURCE_ROD_MODEL and catheter.fallbacks == 1
     steps = np.abs(np.diff(forces))
     assert steps.max() < 2.5 * 1e-3 / BLEND_S * 1.05  # at most the blend's ramp of the 2.5 N difference
@@ -163,6 +162,10 @@ def test_rod_load_estimate_follows_the_shaft_between_samples():
     rod.emit(0.02, 1.4, 10.0)  # an outlier's secant is bounded by the wall's stiffness (force >= 0: no pull)
     est.add(rod.sample, 0.03)
     assert -2.0 <= est.slope <= 0.0
+    rod.emit(0.025, 1.4, -0.4)
+    est.add(rod.sample, 0.04)
+    est.add(rod.sample, 0.05)  # (the same sample again: both joined estimates are this one)
+    assert est.loads(0.06, 0.0)[0] == 0.0  # drawn 1.4 mm back, off the wall: no pull
 
 
 def test_a_step_the_shooting_cannot_take_at_dt_under_wall_friction_converges_in_substeps():
