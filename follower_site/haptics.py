@@ -9,6 +9,7 @@ coupling packet to send back in the ``Feedback``. It records a trace for experim
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import replace
 
@@ -56,15 +57,59 @@ class ContactFollowerDevice(LagFollowerDevice):
         return self._force
 
 
-def params_for_device(device, params=DEFAULT_PARAMS):
+# Both sites' coupling parameters with the mechanism follower: its introducer friction (0.1 N, five times
+# the lag follower's) is paid for by the master's damper alone where the force comes back only after the
+# hand has moved, so b_m rises to 25 N s/m (0.1 N at the hand's 4 mm/s) towards a 1 s round trip.
+MECHANISM_PARAMS = (replace(DEFAULT_PARAMS[0], tdpa=replace(DEFAULT_PARAMS[0].tdpa, master_damping_long=25.0)),
+                    *DEFAULT_PARAMS[1:])
+
+
+def device_braking(device, rate_hz: float = 1000.0) -> tuple[tuple[float, float], ...] | None:
+    """(decel, lag s) per DOF in port units: how the device comes to rest once commanded to stop
+    (:func:`telecath.core.coupling.stopping_travel`), or None for a servo that stops where commanded.
+
+    The mechanism's sequencer brakes its references at ``seq_config.max_accel``; the lag covers the
+    tick before the new target reaches the board, the tick the velocity estimate is old and the
+    drive behind its reference (the board feeds the reference's velocity forward; 2 tau for margin)."""
+    seq_config = getattr(device, "seq_config", None)
+    drives = getattr(getattr(device, "config", None), "drives", None)
+    if seq_config is None or drives is None:
+        return None
+    taus = (drives.handler_T.tau_s, drives.handler_R.tau_s, drives.handler_B.tau_s)
+    return tuple((a * si, 2.0 / rate_hz + 2.0 * tau)
+                 for a, si, tau in zip(seq_config.max_accel.as_tuple(), POSITION_SI, taus))
+
+
+def device_step_fractions(device) -> Callable[[float], float | tuple[float, float, float]]:
+    """The servo response the coupling plans with: per DOF for the mechanism, whose handler drives
+    differ (T's stepper lags 1 ms, the knob's N20 10 ms; ``device.step_fraction`` gives the slowest,
+    which made wave aim T's servo ten times past its wave position), else ``device.step_fraction``.
+    The mechanism's board closes its P loop at kp = 1/(4 tau): a double pole at 1/(2 tau)."""
+    drives = getattr(getattr(device, "config", None), "drives", None)
+    if drives is None or getattr(device, "seq_config", None) is None:
+        return device.step_fraction
+    taus = (drives.handler_T.tau_s, drives.handler_R.tau_s, drives.handler_B.tau_s)
+    return lambda dt: tuple(1.0 - math.exp(-dt / (2.0 * tau)) for tau in taus)
+
+
+def params_for_device(device, params=DEFAULT_PARAMS, rate_hz: float = 1000.0):
     """The coupling's follower parameters for the device in use: TDPA plans each step against the
     largest force jump the device's own sensing can show (``device.force_jump_bounds()``, port
-    units; friction reversals, sensor noise), never below the defaults."""
+    units; friction reversals, sensor noise), never below the defaults, and keeps in reserve the
+    energy of the device's own braking (:func:`device_braking`)."""
     bounds = getattr(device, "force_jump_bounds", None)
-    if bounds is None:
-        return params
-    return tuple(replace(dof, tdpa=replace(dof.tdpa, force_jump_bound=max(dof.tdpa.force_jump_bound, 1.5 * j)))
-                 for dof, j in zip(params, bounds()))
+    if bounds is not None:
+        # The drift correction may push through the device's own friction (a reversal is twice its
+        # level; 0.6 x: the level with margin), not into a wall: without it, a cut in the introducer
+        # would be drift for good.
+        params = tuple(replace(dof, tdpa=replace(dof.tdpa, force_jump_bound=max(dof.tdpa.force_jump_bound, 1.5 * j),
+                                                 push_friction=max(dof.tdpa.push_friction, 0.6 * j)))
+                       for dof, j in zip(params, bounds()))
+    braking = device_braking(device, rate_hz)
+    if braking is not None:
+        params = tuple(replace(dof, tdpa=replace(dof.tdpa, brake_decel=decel, brake_lag_s=lag))
+                       for dof, (decel, lag) in zip(params, braking))
+    return params
 
 
 class FollowerHaptics:
@@ -79,7 +124,7 @@ class FollowerHaptics:
         :meth:`telecath.core.coupling.CouplingLaw.follower_step`."""
         self._response = servo_response if callable(servo_response) else (lambda _dt, r=servo_response: r)
         r = self._response(1.0 / rate_hz)
-        if not 0.0 < r <= 1.0:
+        if not all(0.0 < ri <= 1.0 for ri in ((r,) if isinstance(r, (int, float)) else r)):
             raise ValueError(f"servo_response: must be in (0, 1], got {r!r}")
         self.coupling = FollowerCoupling(kind, params)
         self.kind = self.coupling.kind
@@ -95,8 +140,8 @@ class FollowerHaptics:
     @classmethod
     def for_device(cls, kind, device, rate_hz: float = 1000.0, params=DEFAULT_PARAMS, record: bool = False):
         """The follower port configured from ``device``: its servo's step fraction and its sensing."""
-        return cls(kind, rate_hz=rate_hz, params=params_for_device(device, params), record=record,
-                   servo_response=device.step_fraction)
+        return cls(kind, rate_hz=rate_hz, params=params_for_device(device, params, rate_hz), record=record,
+                   servo_response=device_step_fractions(device))
 
     def step(self, now: float, mode: Mode, session: str | None, epoch: int, setpoint: Joints | None,
              incoming: CouplingPacket | None, measured: Joints, force: Forces,
@@ -124,8 +169,9 @@ class FollowerHaptics:
                 self._engaged, self._epoch = True, epoch
             if setpoint is not None:
                 self._x_ref = [v * s for v, s in zip(setpoint.as_tuple(), POSITION_SI)]
-            x = self.coupling.step(self._x_ref, f, packet_from_wire(incoming), dt, x_meas,
-                                   min(1.0, self._response(max(dt, self.dt))), rtt_s)
+            response = self._response(max(dt, self.dt))
+            response = min(1.0, response) if isinstance(response, (int, float)) else [min(1.0, r) for r in response]
+            x = self.coupling.step(self._x_ref, f, packet_from_wire(incoming), dt, x_meas, response, rtt_s)
             out = Joints.of(v / s for v, s in zip(x, POSITION_SI))
         if self.record:
             st = self.coupling.states

@@ -104,13 +104,25 @@ class TdpaParams:
     drift_speed_max: bound on the drift-correction velocity (m/s or rad/s).
     push_cutoff_force: a drift correction that would push against f_s acts with weight
         max(0, 1 - |f_s|/push_cutoff_force) (N or N·m), one that moves with f_s always acts;
-        0: no weighting (the correction pushes into a wall too).
+        0: no weighting (the correction pushes into a wall too). push_friction: a force up to this
+        (N or N·m: the device's own friction) does not count against the weight, |f_s| - push_friction does.
     stiffness_bound: the environment's stiffest response the follower's controller plans for
         (N/m or N·m/rad); force_jump_bound: the largest force step not due to motion (N or N·m:
         friction reversals).
     tank_max, tank_min, tank_rtt: a port's usable budget (J) at zero and at long round-trip
         times, and the round trip (s, > 0) over which it falls (:func:`tank_size`); tank_max 0:
         unbounded.
+    brake_decel, brake_lag_s: follower only, the device's stopping behaviour: once commanded to
+        stop it comes to rest after ``v^2/(2 brake_decel) + |v| brake_lag_s`` more travel (m/s^2 or
+        rad/s^2, s; brake_decel 0: it stops where commanded, a servo without a reference profile).
+        The controller keeps the energy of that travel in reserve (:func:`stopping_travel`).
+    master_damping_long, damping_rtt: master only, b_m at long round trips, reached linearly at
+        ``damping_rtt`` (s, > 0) and beyond (master_damping_long 0: b_m at every round trip). Where the
+        follower's force comes back only after the hand has moved, the damper alone pays for the
+        follower's friction during the move: b_m >= |friction| / speed.
+    damping_fill: master only, the fraction of the follower's tank (:func:`tank_size`) the master's
+        damper keeps filled: b_m acts in proportion to how far the follower's budget, as the master
+        estimates it, is below that level, and not at all above it (0: b_m always acts in full).
     """
 
     master_damping: float = 0.0
@@ -118,16 +130,24 @@ class TdpaParams:
     drift_gain: float = 10.0
     drift_speed_max: float = 0.02
     push_cutoff_force: float = 0.05
+    push_friction: float = 0.0
     stiffness_bound: float = 0.0
     force_jump_bound: float = 0.0
     tank_max: float = 0.0
     tank_min: float = 0.0
     tank_rtt: float = 0.005
+    brake_decel: float = 0.0
+    brake_lag_s: float = 0.0
+    damping_fill: float = 0.0
+    master_damping_long: float = 0.0
+    damping_rtt: float = 1.0
 
     def __post_init__(self) -> None:
         _check_non_negative(self)
         if not self.tank_rtt > 0:
             raise ValueError(f"tank_rtt: must be > 0 s, got {self.tank_rtt!r}")
+        if not self.damping_rtt > 0:
+            raise ValueError(f"damping_rtt: must be > 0 s, got {self.damping_rtt!r}")
         if self.tank_min > self.tank_max:
             raise ValueError(f"tank_min: must be <= tank_max, got {self.tank_min!r} > {self.tank_max!r}")
 
@@ -149,14 +169,17 @@ class DofParams:
 # Defaults per DOF (T, R, B), tuned for the master/follower models of sim/ and master_site/.
 DEFAULT_PARAMS: tuple[DofParams, DofParams, DofParams] = (
     DofParams(
-        wave=WaveParams(impedance=5.0, drift_gain=10.0, drift_speed_max=0.02, drift_cutoff_force=0.05),
+        # wave impedance: a wall force step df makes the matched damper ask for df/(2b) more speed within
+        # the contact's time constant 2b/k; the mechanism's references accelerate at a = 1 m/s^2, so
+        # b >= sqrt(df k / (4 a)) = 16 N s/m for a 1 N step into 1000 N/m (at b = 5 it bounced off the wall)
+        wave=WaveParams(impedance=20.0, drift_gain=10.0, drift_speed_max=0.02, drift_cutoff_force=0.05),
         # stiffness_bound: the stiffest wall (2000 N/m) plus its damping over one 1 kHz tick, with margin;
         # force_jump_bound: a Coulomb friction reversal (2 x 0.02 N insertion), with margin; tank: 300 µJ at
         # zero round trip down to 30 µJ (about one master encoder count, 75 µm, at 0.4 N) at long ones, from
         # lockstep sweeps (see docs/coupling.md).
         tdpa=TdpaParams(master_damping=5.0, force_rate=30.0, drift_gain=10.0, drift_speed_max=0.02,
                         push_cutoff_force=0.05, stiffness_bound=5000.0, force_jump_bound=0.05, tank_max=3e-4,
-                        tank_min=3e-5, tank_rtt=0.005)),
+                        tank_min=3e-5, tank_rtt=0.005, damping_fill=0.5)),
     # rotation and knob: force_jump_bound a friction reversal of 2 x 0.05 mN·m, with margin; no tank bound
     DofParams(
         wave=WaveParams(impedance=2e-4, drift_gain=10.0, drift_speed_max=0.5, drift_cutoff_force=2e-4),
@@ -203,9 +226,12 @@ class PortState:
     f_rendered: float = 0.0  # tdpa master: the force rendered at the previous tick (recovery rate limit)
     reserve: float = 0.0  # wave follower: energy its matching damper absorbed, not yet spent on drift (J)
     burned: float = 0.0  # tdpa: budget above the tank bound dissipated (J, cumulative)
+    e_in_lagged: float = 0.0  # tdpa master: e_in through a first-order lag of one round trip (J)
 
     def packet(self) -> PortPacket:
-        return PortPacket(0.0, self.e_in, self.e_out, self.wave_sent)
+        """What the peer hears: the energy the tank bound dissipated left the channel too, so it is
+        sent in e_out (the peer's estimate of this port's budget needs it; monotone as both parts are)."""
+        return PortPacket(0.0, self.e_in, self.e_out + self.burned, self.wave_sent)
 
     @property
     def observed_split(self) -> float:
@@ -437,13 +463,30 @@ def tank_size(p: TdpaParams, rtt_s: float | None) -> float:
     return p.tank_min + (p.tank_max - p.tank_min) * math.exp(-max(0.0, rtt_s) / p.tank_rtt)
 
 
-def _budget(p: TdpaParams, state: PortState, rtt_s: float | None) -> tuple[PortState, float]:
+def stopping_travel(p: TdpaParams, v: float) -> float:
+    """TDPA follower: how far the device still travels (m or rad, >= 0) when commanded to stop while
+    moving at ``v``: ``v^2/(2 brake_decel) + |v| brake_lag_s``; 0 for a servo that stops where commanded."""
+    if p.brake_decel <= 0:
+        return 0.0
+    return v * v / (2.0 * p.brake_decel) + abs(v) * p.brake_lag_s
+
+
+def _stop_reserve(p: TdpaParams, travel: float, f_s: float) -> float:
+    """TDPA follower: the energy (J) a stop over ``travel`` may book against ``f_s``, bounded as a step
+    of that length is (:func:`_planned_step`): (|f_s| + j/2)·d + k·d^2/2."""
+    return (abs(f_s) + 0.5 * p.force_jump_bound) * travel + 0.5 * p.stiffness_bound * travel * travel
+
+
+def _budget(p: TdpaParams, state: PortState, rtt_s: float | None, committed: float = 0.0) -> tuple[PortState, float]:
     """TDPA: the energy this port may still let out (J, >= 0), i.e. its split observer: what the
     peer put in, as heard, minus what this port let out and what the tank bound dissipated.
-    Budget above :func:`tank_size` is dissipated for good, so no port holds a large store of
-    old energy that could feed a sustained oscillation or be released at once."""
+    Budget above :func:`tank_size` (plus ``committed``: energy already owed, a stop under way or a
+    drift to return) is dissipated for good, so no port holds a large store of old energy that
+    could feed a sustained oscillation or be released at once."""
     level = state.observed_split
     cap = tank_size(p, rtt_s)
+    if cap > 0:
+        cap += committed
     if cap > 0 and level > cap:
         state = replace(state, burned=state.burned + level - cap)
         level = cap
@@ -451,13 +494,16 @@ def _budget(p: TdpaParams, state: PortState, rtt_s: float | None) -> tuple[PortS
 
 
 def _planned_step(p: TdpaParams, state: PortState, lead: float, f_s: float, servo_response: float,
-                  allowed: float) -> tuple[PortState, float]:
+                  allowed: float, step_max: float | None = None) -> tuple[PortState, float]:
     """TDPA follower's passivity controller (admittance type) on the command: the servo moves by d,
     at most r·s·lead in the next tick (r = servo_response; it does not overshoot), against a force
     that changes by at most k·|d| + j (k = stiffness_bound, j = force_jump_bound), so the energy
     booked next tick (the mean force times d) is at most -f_s·d + (k·d^2 + j·|d|)/2; the largest
-    s in [0, 1] within the budget ``allowed``. Returns (state, lead scaled by s)."""
-    step = servo_response * lead
+    s in [0, 1] within the budget ``allowed``. ``step_max``: the most a device whose reference is
+    speed- and acceleration-limited moves in one tick, whatever the lead (then d = min(r·s·lead,
+    step_max)). Returns (state, lead scaled by s)."""
+    full = servo_response * lead
+    step = full if step_max is None or abs(full) <= step_max else math.copysign(step_max, full)
     a = 0.5 * p.stiffness_bound * step * step
     b = -f_s * step + 0.5 * p.force_jump_bound * abs(step)
     if a + b > allowed:
@@ -465,10 +511,45 @@ def _planned_step(p: TdpaParams, state: PortState, lead: float, f_s: float, serv
             s = (-b + math.sqrt(b * b + 4.0 * a * allowed)) / (2.0 * a)
         else:
             s = allowed / b  # here a == 0, so b > allowed >= 0
-        s = max(0.0, min(1.0, s))
+        s = max(0.0, min(1.0, s))  # of the step; below step_max, so the lead shrinks as s·step/full
         state = replace(state, dissipated=state.dissipated + (a + b) - (a * s * s + b * s))
-        lead *= s
+        lead *= s * step / full
     return state, lead
+
+
+def _master_damping(p: TdpaParams, state: PortState, dt: float, rtt_s: float | None) -> tuple[PortState, float]:
+    """TDPA master: the damping b_m to render this tick (>= 0, so always passive for the operator).
+
+    b_m is the follower's energy source. With ``damping_fill`` it acts only while the follower's
+    budget, as estimated here, is below damping_fill x its tank (:func:`tank_size`), in proportion to
+    the shortfall: where the follower has energy, the handle renders the follower's force alone. The
+    estimate: this port's input through a first-order lag of one round trip (what the follower has
+    heard of it, less what it spent meanwhile that has not come back yet) minus the follower's output
+    as heard (its e_out includes what its tank bound dissipated). Over long round trips, where more
+    energy is in flight than the level holds, the estimate is not trusted and b_m acts in full."""
+    damping = master_damping(p, rtt_s)
+    if p.damping_fill <= 0 or damping <= 0:
+        return state, damping
+    rtt = rtt_s if rtt_s is not None else p.tank_rtt
+    lagged = state.e_in_lagged + (state.e_in - state.e_in_lagged) * (1.0 - math.exp(-dt / max(rtt, dt)))
+    state = replace(state, e_in_lagged=lagged)
+    level = p.damping_fill * tank_size(p, rtt_s)
+    if level <= 0:
+        return state, damping
+    shortfall = max(0.0, min(1.0, 1.0 - (lagged - state.peer_e_out) / level))
+    # The estimate is only as good as the energy in flight over a round trip (e_in - lagged, this
+    # port's input rate times the round trip) is small against the level: trust it that far.
+    trust = max(0.0, 1.0 - (state.e_in - lagged) / level)
+    return state, damping * (1.0 - trust * (1.0 - shortfall))
+
+
+def master_damping(p: TdpaParams, rtt_s: float | None) -> float:
+    """TDPA master: b_m for a round trip (s; None: not known yet, read as long), from master_damping
+    at zero to master_damping_long at damping_rtt and beyond."""
+    if p.master_damping_long <= 0:
+        return p.master_damping
+    reach = 1.0 if rtt_s is None else min(1.0, max(0.0, rtt_s) / p.damping_rtt)
+    return p.master_damping + (p.master_damping_long - p.master_damping) * reach
 
 
 class TdpaCoupling(_Law):
@@ -482,7 +563,8 @@ class TdpaCoupling(_Law):
     def master_step(self, state, v_m, f_fb, incoming, dt, v_smooth=None, rtt_s=None):
         state = _heard(state, incoming)
         p = self.params
-        f = (f_fb or 0.0) - p.master_damping * (v_m if v_smooth is None else v_smooth)
+        state, damping = _master_damping(p, state, dt, rtt_s)
+        f = (f_fb or 0.0) - damping * (v_m if v_smooth is None else v_smooth)
         if p.force_rate > 0:
             # Recovery limit: |f| may grow only gradually after a cut (shrinking |f| is always
             # passive for the channel), so the controller does not chatter bang-bang.
@@ -503,19 +585,43 @@ class TdpaCoupling(_Law):
         p = self.params
         if x_meas is None:
             x_meas = state.x
+        v_meas = 0.0 if state.x_meas_prev is None else (x_meas - state.x_meas_prev) / dt
         state = _book_at_tool(state, f_s, x_meas, dt)  # before the budget: the booking is part of it
         prev = state.x_ref_prev if state.x_ref_prev is not None else x_ref
-        v_drift = _clip(p.drift_gain * (prev - state.x), p.drift_speed_max)
+        drift = prev - state.x
+        v_drift = _clip(p.drift_gain * drift, p.drift_speed_max)
+        weight = 1.0
         if v_drift * f_s < 0 and p.push_cutoff_force > 0:
             # Drift correction that would push against the environment: free space only, so in
             # contact the follower moves with the master and can hand the wall's energy back.
-            v_drift *= max(0.0, 1.0 - abs(f_s) / p.push_cutoff_force)
+            weight = max(0.0, 1.0 - max(0.0, abs(f_s) - p.push_friction) / p.push_cutoff_force)
+            v_drift *= weight
         v = (x_ref - prev) / dt + v_drift
         lead = state.x + v * dt - x_meas  # where the servo is sent, relative to where it is
-        # The position the controller gives up is drift, returned later when the budget allows.
-        state, allowed = _budget(p, state, rtt_s)
-        state, lead = _planned_step(p, state, lead, f_s, servo_response, allowed)
-        x = x_meas + lead
+        # A device that brakes along a reference profile (brake_decel > 0) goes on after any command:
+        # the energy of that stop is kept in reserve, so a cut never finds the budget spent.
+        stop = stopping_travel(p, v_meas)
+        reserve = _stop_reserve(p, stop, f_s)
+        # The position the controller gives up is drift, returned later when the budget allows: the
+        # tank may hold the energy of that return too, as far as the drift correction may act (in
+        # free space; not into a wall), or a long round trip's small tank would burn it.
+        owed = weight * (abs(f_s) + 0.5 * p.force_jump_bound) * abs(drift)
+        state, allowed = _budget(p, state, rtt_s, reserve + owed)
+        # Such a device moves at most (|v| + 2 decel dt) dt in the next tick (its reference may speed up
+        # by decel dt, and the servo catch up as much again).
+        step_max = (abs(v_meas) + 2.0 * p.brake_decel * dt) * dt if p.brake_decel > 0 else None
+        state, cut = _planned_step(p, state, lead, f_s, servo_response, max(0.0, allowed - reserve), step_max)
+        if stop > 0 and cut != lead:
+            # Cut: send the device no shorter than where its braking alone takes it; a command short
+            # of that would make it brake past and come back, travelling twice against the friction.
+            # (Not the whole reserved travel: a target further than the braking distance would have
+            # its reference speed up again.)
+            # A stop point once sent stays put (never past the last command): recomputed from each new
+            # measurement it would run ahead of a device braking along it, which then never brakes.
+            direction = math.copysign(1.0, v_meas)
+            floor = min(0.5 * v_meas * v_meas / p.brake_decel, direction * (state.x - x_meas))
+            cut = direction * max(direction * cut, floor)
+        x = x_meas + cut
         state = replace(state, x=x, x_ref_prev=x_ref)
         return state, x, state.packet()
 
@@ -588,15 +694,16 @@ class FollowerCoupling(_Ports):
         self.states = [PortState(x=s.x) for s in self.states]
         self.packets = [PortPacket(), PortPacket(), PortPacket()]
 
-    def step(self, x_ref, f_s, incoming, dt: float, x_meas=None, servo_response: float = 1.0,
+    def step(self, x_ref, f_s, incoming, dt: float, x_meas=None, servo_response=1.0,
              rtt_s: float | None = None) -> list[float]:
-        """x_ref (3,), f_s (3,), incoming: 3 PortPacket or None, x_meas (3,) or None -> commanded
-        position (3,), port units. See :meth:`CouplingLaw.follower_step`."""
+        """x_ref (3,), f_s (3,), incoming: 3 PortPacket or None, x_meas (3,) or None, servo_response:
+        one for all DOFs or (3,) -> commanded position (3,), port units. See :meth:`CouplingLaw.follower_step`."""
+        responses = (servo_response,) * 3 if isinstance(servo_response, (int, float)) else servo_response
         out = []
         for i, law in enumerate(self.laws):
             self.states[i], x, self.packets[i] = law.follower_step(
                 self.states[i], x_ref[i], f_s[i], None if incoming is None else incoming[i], dt,
-                None if x_meas is None else x_meas[i], servo_response, rtt_s)
+                None if x_meas is None else x_meas[i], responses[i], rtt_s)
             out.append(x)
         return out
 

@@ -23,7 +23,7 @@ import numpy as np
 from follower_site.core import FollowerCore, FollowerCoreConfig, FollowerInbox
 from follower_site.device import FollowerDevice
 from follower_site.device_io import follower_tick
-from follower_site.haptics import TRACE_FIELDS, ContactFollowerDevice, FollowerHaptics
+from follower_site.haptics import MECHANISM_PARAMS, TRACE_FIELDS, ContactFollowerDevice, FollowerHaptics
 from follower_site.safety import SafetyConfig
 from master_site.core import MasterCore, MasterCoreConfig, MasterInbox
 from master_site.device import MasterDevice
@@ -145,7 +145,7 @@ class ContactRun:
     wall_stiffness: float = 1000.0
     duration_s: float = 12.0
     rate_hz: float = 1000.0
-    params: tuple = DEFAULT_PARAMS
+    params: tuple | None = None  # None: the follower device's (DEFAULT_PARAMS; MECHANISM_PARAMS)
     follower_phase: float = 0.5  # the follower ticks this fraction of a period after the master
     hiccup_prob: float = 0.0  # per tick and site: the chance that the site's loop stalls (a busy machine)
     hiccup_ticks: int = 5  # how many ticks a stall skips
@@ -161,9 +161,12 @@ def contact_sites(run: ContactRun) -> LockstepSites:
     against the tissue wall, both cores as ``telecath master|follower`` build them."""
     master_device = HapticMasterDevice(ImpedanceOperator(ContactScript(wall_mm=run.wall_mm)))
     follower_device = contact_follower_device(run)
+    params = run.params
+    if params is None:
+        params = MECHANISM_PARAMS if run.follower_device == "mechanism" else DEFAULT_PARAMS
     master = MasterCore(LOCKSTEP_SESSION_ID, MasterCoreConfig(rate_hz=run.rate_hz, coupling=run.coupling,
-                                                              coupling_params=run.params, rate_limit=True))
-    haptics = FollowerHaptics.for_device(run.coupling, follower_device, run.rate_hz, run.params, record=True)
+                                                              coupling_params=params, rate_limit=True))
+    haptics = FollowerHaptics.for_device(run.coupling, follower_device, run.rate_hz, params, record=True)
     follower = FollowerCore(FollowerCoreConfig(safety=gate_config(run.m2f, run.watchdog_s)), haptics=haptics,
                             mechanism=run.follower_device == "mechanism")
     return LockstepSites(master, master_device, follower, follower_device, Channel(run.m2f, run.seed),

@@ -29,6 +29,8 @@ from telecath.core.coupling import (
     WaveCoupling,
     WaveParams,
     coupling_law,
+    master_damping,
+    stopping_travel,
     tank_size,
 )
 
@@ -242,6 +244,99 @@ def test_tank_bound_never_costs_passivity():
     assert min(min(m.observed_split, f.observed_split) for m, f in hist) >= -1e-12
     assert min(min(m.observed_net, f.observed_net) for m, f in hist) >= -1e-12
     assert hist[-1][0].burned + hist[-1][1].burned > 0  # the bound was reached
+
+
+def run_braking_follower(params: TdpaParams, decel=1.0, coulomb=0.1, n=1200):
+    """Zero delay (one tick each way), a master that moves at 10 mm/s and stops at once, a follower
+    whose reference tracks its setpoint speed- and acceleration-limited (``decel``, m/s^2: as the
+    mechanism's sequencer does) against Coulomb friction. Returns [(master state, follower state)]."""
+    law = TdpaCoupling(params)
+    m, f = PortState(), PortState()
+    x_m = x_dev = v_dev = x_cmd = 0.0
+    to_f, to_m, f_heard, history = None, None, None, []
+    for i in range(n):
+        v = 0.01 if 100 <= i < 600 else 0.0
+        m, _force, out_m = law.master_step(m, v, f_heard, to_m, DT)
+        x_m += v * DT
+        x_before = x_dev
+        e = x_cmd - x_dev
+        v_des = math.copysign(min(0.04, math.sqrt(2.0 * decel * abs(e))), e)
+        v_dev += max(-decel * DT, min(decel * DT, v_des - v_dev))
+        x_dev += v_dev * DT
+        f_env = -coulomb * math.tanh((x_dev - x_before) / DT / 1e-3)
+        f, x_cmd, out_f = law.follower_step(f, x_m, f_env, to_f, DT, x_dev, 0.4)
+        to_f, to_m, f_heard = out_m, out_f, f_env
+        history.append((m, f))
+    return history
+
+
+def test_tdpa_stays_passive_with_a_braking_device_and_follows_it():
+    """A device that brakes along its reference runs on after a cut: the controller keeps that stop's
+    energy in reserve (``brake_decel``), so the observers stay non-negative, and the follower still
+    follows the master's 5 mm."""
+    params = replace(P.tdpa, force_jump_bound=0.3, push_cutoff_force=0.3, brake_decel=1.0, brake_lag_s=0.004)
+    hist = run_braking_follower(params)
+    assert min(min(m.observed_net, f.observed_net) for m, f in hist) >= -1e-12
+    assert min(f.observed_split for _m, f in hist) >= -1e-12
+    assert hist[-1][1].x_meas_prev == pytest.approx(0.005, abs=5e-4)
+
+
+def test_a_cut_sends_a_braking_device_to_where_it_stops_not_back():
+    """Out of budget while moving at 20 mm/s: a servo that stops where commanded is sent to where it
+    is; a device braking at 1 m/s^2 to where its braking takes it (2e-4 m on), since a setpoint short of
+    that would make it brake past and come back against the friction, and the stop's energy is kept."""
+    state = PortState(peer_e_in=1e-6, x=0.0105, x_ref_prev=0.0105, x_meas_prev=0.00998)
+    plain = TdpaCoupling(replace(P.tdpa, tank_max=0.0, tank_min=0.0))
+    _, x, _ = plain.follower_step(state, 0.0105, -0.1, None, DT, 0.010, 0.4)
+    assert x == pytest.approx(0.010)
+    braking = TdpaCoupling(replace(P.tdpa, tank_max=0.0, tank_min=0.0, brake_decel=1.0, brake_lag_s=0.004))
+    _, x, _ = braking.follower_step(state, 0.0105, -0.1, None, DT, 0.010, 0.4)
+    assert x == pytest.approx(0.010 + 0.02 ** 2 / 2.0)
+    # a stop point once sent stays put: never past the last command
+    _, x, _ = braking.follower_step(replace(state, x=0.0101), 0.0105, -0.1, None, DT, 0.010, 0.4)
+    assert x == pytest.approx(0.0101)
+
+
+def test_stopping_travel():
+    p = replace(P.tdpa, brake_decel=2.0, brake_lag_s=0.003)
+    assert stopping_travel(p, 0.02) == pytest.approx(0.02 ** 2 / 4.0 + 0.02 * 0.003)
+    assert stopping_travel(p, -0.02) == stopping_travel(p, 0.02)
+    assert stopping_travel(replace(p, brake_decel=0.0), 0.02) == 0.0  # a servo that stops where commanded
+
+
+def test_master_damping_acts_only_while_the_follower_is_short():
+    """With damping_fill the master's damper acts in proportion to how far the follower's budget, as
+    estimated at the master, is below the fill level: the handle renders the follower's force alone
+    while the follower has energy."""
+    p = replace(P.tdpa, damping_fill=0.5, force_rate=0.0)
+    law = TdpaCoupling(p)
+    rtt = 0.001
+    level = 0.5 * tank_size(p, rtt)
+    full = PortState(e_in=2 * level, e_in_lagged=2 * level)  # the follower heard it all and spent nothing
+    _, f, _ = law.master_step(full, 0.005, -0.1, None, DT, rtt_s=rtt)
+    assert f == pytest.approx(-0.1)
+    empty = PortState(e_in=2 * level, e_in_lagged=2 * level, peer_e_out=2 * level)  # it spent all of it
+    _, f, _ = law.master_step(empty, 0.005, -0.1, None, DT, rtt_s=rtt)
+    assert f == pytest.approx(-0.1 - p.master_damping * 0.005)
+    # a long round trip: more energy in flight than the level holds, so the estimate is not trusted
+    flight = PortState(e_in=1.0, e_in_lagged=0.0)
+    _, f, _ = law.master_step(flight, 0.005, -0.1, None, DT, rtt_s=1.0)
+    assert f == pytest.approx(-0.1 - p.master_damping * 0.005)
+
+
+def test_master_damping_rises_with_the_round_trip_to_its_long_value():
+    p = replace(P.tdpa, master_damping=5.0, master_damping_long=25.0, damping_rtt=1.0)
+    assert master_damping(p, 0.0) == 5.0
+    assert master_damping(p, 0.5) == pytest.approx(15.0)
+    assert master_damping(p, 2.0) == 25.0
+    assert master_damping(p, None) == 25.0  # not measured yet: the cautious value
+    assert master_damping(replace(p, master_damping_long=0.0), 2.0) == 5.0
+
+
+def test_the_packet_counts_the_tank_bounds_dissipation_as_energy_out():
+    state = PortState(e_in=1e-3, e_out=2e-4, burned=3e-4)
+    assert state.packet().e_out == pytest.approx(5e-4)
+    assert state.packet().e_in == 1e-3
 
 
 def test_tank_size_falls_with_the_round_trip_time():
