@@ -154,11 +154,121 @@ def compare_demo(pairs: int, seconds: float, settings: list[str]) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------------------- the line model
+class _LineBoard:
+    """McuSim behind a modelled serial line, in simulated time (no processes, no clocks): the board
+    ticks ``phi_s`` after each host tick, a state takes ``up_s`` to the host, a setpoint ``down_s`` to
+    the board, which applies it at arrival. A FollowerMcu for the shipped MechanismFollowerDevice."""
+
+    def __init__(self, mcu, phi_s: float, up_s: float, down_s: float):
+        self.mcu, self.phi, self.up, self.down, self.now = mcu, phi_s, up_s, down_s, 0.0
+        self.pending: list = []  # (arrival, method, args)
+        self.states: list = []  # (delivery, reading, applied_seq)
+        self._reading = mcu.read()
+
+    def home(self, timeout_s: float = 120.0) -> bool:
+        ok = self.mcu.home(timeout_s)
+        self.t0 = np.ceil(self.mcu.t * 1e3) / 1e3 + 1.0  # the host's first tick
+        self.mcu.step_to(self.t0)
+        self.mcu.t = self.t0 + self.phi - self.mcu.dt  # the board's tick phase against the host's
+        self._next_tick, self._reading = self.mcu.t + self.mcu.dt, self.mcu.read()
+        return ok
+
+    def step_to(self, _now: float) -> None:
+        while True:
+            arrival = self.pending[0][0] if self.pending else np.inf
+            if min(arrival, self._next_tick) > self.now:
+                break
+            if arrival <= self._next_tick:
+                _, method, args = self.pending.pop(0)
+                getattr(self.mcu, method)(*args)
+            else:
+                self.mcu.step_to(self._next_tick + 1e-12)
+                self.states.append((self._next_tick + self.up, self.mcu.read()))
+                self._next_tick += self.mcu.dt
+        while self.states and self.states[0][0] <= self.now + 1e-12:
+            _, self._reading = self.states.pop(0)
+
+    def read(self):
+        return self._reading
+
+    def set_targets(self, position, velocity, accel) -> None:
+        self.pending.append((self.now + self.down, "set_targets", (position, velocity, accel)))
+
+    def set_grippers(self, cart_closed: bool, forward_closed: bool) -> None:
+        self.pending.append((self.now + self.down, "set_grippers", (cart_closed, forward_closed)))
+
+    def hold(self) -> None:
+        self.pending.append((self.now + self.down, "hold", ()))
+
+
+def line_model(seconds: float, line: tuple[float, float, float] | None, handle: str = "ideal") -> list[float]:
+    """Tracking error RMS (T mm, R deg, B deg) of the shipped mechanism device following the demo's
+    sweep, as the follower core counts it (the command minus the measured joints, every tick), in
+    simulated time: in process (``line`` None) or over a line (phi, up, down in s). ``handle``: the
+    master reads the sweep ideally (the in-process scripted master), as raw encoder counts, or on
+    the encoder line (master_site/encoder.py, as the serial driver does)."""
+    from follower_site.mcu_sim import McuSim
+    from follower_site.mechanism_device import MechanismConfig, MechanismFollowerDevice
+    from master_site.encoder import EncoderFit
+    from master_site.serial_device import EXPECTED_COUNT_SIZE
+    from sim.scripted import motion_by_name
+    from telecath.core.joints import Joints
+
+    config = MechanismConfig()
+    mcu = McuSim(config.mcu_config())
+    board = _LineBoard(mcu, *line) if line is not None else None
+    device = MechanismFollowerDevice(config, board or mcu)
+    device.home(120.0)
+    t0 = board.t0 if board is not None else mcu.t
+    start, sweep, fit = device.measured_js(), motion_by_name("sweep"), EncoderFit()
+    errors = []
+    for k in range(int(seconds * 1000)):
+        now = t0 + k * 1e-3
+        if board is not None:
+            board.now = now
+        device.update(now)
+        q = sweep(k * 1e-3)[0].as_tuple()
+        if handle != "ideal":
+            q = [round(v / c) * c for v, c in zip(q, EXPECTED_COUNT_SIZE)]
+            if handle == "fit":
+                fit.update(k * 1e-3, q)
+                q = fit.position(k * 1e-3)
+        setpoint = Joints.of(q) + start
+        errors.append((setpoint - device.measured_js()).as_tuple())
+        device.servo_jp(setpoint)
+        device.write(now)
+    return [round(float(v), 4) for v in np.sqrt(np.mean(np.square(errors), axis=0))]
+
+
+LINE_CASES = (  # (label, line (phi, up, down) s, handle)
+    ("in process, ideal handle", None, "ideal"),
+    ("line, 0 ticks late (phi 0.5 ms, up/down 0.2 ms)", (5e-4, 2e-4, 2e-4), "ideal"),
+    ("line, 1 tick late (phi 0.1 ms, up/down 0.2 ms)", (1e-4, 2e-4, 2e-4), "ideal"),
+    ("line, 2 ticks late (phi 0.5 ms, up/down 0.6 ms)", (5e-4, 6e-4, 6e-4), "ideal"),
+    ("in process, handle as raw encoder counts", None, "counts"),
+    ("in process, handle on the encoder line", None, "fit"),
+)
+
+
+def compare_line_model(seconds: float) -> int:
+    base = None
+    for label, line, handle in LINE_CASES:
+        rms = line_model(seconds, line, handle)
+        base = base or rms
+        print(json.dumps({"case": label, "tracking_error_rms": dict(zip(DOFS, rms)),
+                          "ratio": {k: round(v / b, 3) for k, v, b in zip(DOFS, rms, base)}}), flush=True)
+    return 0
+
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--budget", action="store_true", help="print the bandwidth budget table only")
     ap.add_argument("--demo", type=int, metavar="N", help="compare N demo runs on emulated boards with N in-process")
+    ap.add_argument("--line-model", action="store_true", help="the offline model of the line and the handle's "
+                    "encoder (simulated time: the shipped mechanism, McuSim and encoder estimator)")
     ap.add_argument("--rate-limit", action="store_true", help="--demo: both kinds run telecath demo --rate-limit")
     ap.add_argument("--rt-priority", metavar="N", help="--demo: both kinds run telecath demo --rt-priority N (the "
                     "sites' loops and, emulated, the board emulators SCHED_FIFO)")
@@ -167,6 +277,8 @@ def main() -> int:
     if args.budget:
         print(markdown_table())
         return 0
+    if args.line_model:
+        return compare_line_model(args.seconds)
     if args.demo:
         settings = [*(["--rate-limit"] if args.rate_limit else []),
                     *(["--rt-priority", args.rt_priority] if args.rt_priority else []),

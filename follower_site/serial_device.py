@@ -12,16 +12,12 @@ off the loop thread, before anything moves; only a deliberate re-engage then cle
 from __future__ import annotations
 
 import math
-import statistics
 import threading
 import time
-from collections import deque
 
 from follower_site.device import GripState, HomingPhase, McuReading
 from follower_site.drives import DRIVE_KEYS, FollowerDrives
-from follower_site.mcu_sim import McuConfig
 from follower_site.mechanism_device import MechanismConfig, MechanismFollowerDevice, config_from_args, follower_limits
-from follower_site.sequencer import Axis, coast
 from telecath.core.errors import UserError
 from telecath.core.joints import JointLimits, Joints
 from telecath.core.status import SerialLinkStatus
@@ -34,9 +30,6 @@ FLAG = "--follower-device"
 COUNT_SIZE_TOLERANCE = 1e-6  # relative: the board sends float32
 HOMING_TIMEOUT_S = 120.0
 CONFIG_READ_RETRIES = 3  # a read-back lost to a corrupted frame is asked again (the read changes nothing)
-APPLY_LAGS_KEPT = 64  # the setpoints' apply lags the lead is the median of
-MAX_LEAD_S = 0.004  # a longer measured lag is a stall, not the line: the lead stays within the board's extrapolation
-SETPOINTS_TRACKED = 256
 _GRIPS = tuple(GripState(name) for name in GRIP_STATES)
 _PHASES = tuple(HomingPhase(name) for name in HOMING_PHASES)
 _ZERO5 = (0.0,) * 5
@@ -58,63 +51,14 @@ def reading_from_state(state: FollowerState, t: float, count_size: tuple[float, 
         homing=_PHASES[state.homing] if state.homing < len(_PHASES) else HomingPhase.FAILED, faults=tuple(faults))
 
 
-class ApplyLag:
-    """How much later, in board time, the board starts running a setpoint than the state the host
-    computed it from: the board tick before the first state that reports its seq as applied, less
-    that state's reference time. In process (:class:`~follower_site.mcu_sim.McuSim`) it is 0; over a
-    line it is the state's way up, the host's wait for its tick, the setpoint's way down and the wait
-    for the board's next tick: one or two board periods, depending on the board tick's phase
-    against the host's. :meth:`lead_s` is the median of the last ``APPLY_LAGS_KEPT``, whole board
-    periods, at most ``MAX_LEAD_S``."""
-
-    def __init__(self):
-        self._sent: deque[tuple[int, float]] = deque(maxlen=SETPOINTS_TRACKED)  # (seq, reference board time)
-        self._lags: deque[float] = deque(maxlen=APPLY_LAGS_KEPT)
-        self._applied: int | None = None
-        self._last_t: float | None = None
-        self.period_s: float | None = None  # the board's tick: the shortest spacing of its states
-        self._lead = 0.0
-
-    def sent(self, seq: int, t_ref: float) -> None:
-        self._sent.append((seq, t_ref))
-
-    def state(self, t: float, applied_seq: int) -> None:
-        """A new state (board time ``t``, s) reporting ``applied_seq``."""
-        last, self._last_t = self._last_t, t
-        if last is not None and t > last:
-            self.period_s = t - last if self.period_s is None else min(self.period_s, t - last)
-        if applied_seq == self._applied or self.period_s is None:
-            self._applied = applied_seq
-            return
-        self._applied = applied_seq
-        while self._sent and self._sent[0][0] != applied_seq:
-            self._sent.popleft()  # superseded before a board tick ran them (or lost on the line)
-        if not self._sent:
-            return
-        _, t_ref = self._sent.popleft()
-        lag = t - self.period_s - t_ref
-        if lag >= 0.0:
-            self._lags.append(lag)
-            ticks = round(statistics.median(self._lags) / self.period_s)
-            self._lead = min(ticks * self.period_s, MAX_LEAD_S)
-
-    def lead_s(self) -> float:
-        return self._lead
-
-
 class SerialFollowerMcu:
     """The follower's board over a serial link; implements :class:`follower_site.device.FollowerMcu`.
 
     ``drives``: what the host expects of the board (count sizes are checked at every connection)."""
 
-    def __init__(self, link: SerialLink, drives: FollowerDrives = FollowerDrives(), board: McuConfig | None = None):
-        """``board``: the board's extrapolation contract (``extrapolation_s``, ``stale_decel``; the
-        mechanism's :meth:`MechanismConfig.mcu_config`), which the line's lead follows."""
+    def __init__(self, link: SerialLink, drives: FollowerDrives = FollowerDrives()):
         self.link = link
         self.count_size = tuple(float(r) for r in drives.array("resolution"))
-        board = board if board is not None else McuConfig(drives=drives)
-        self._extrapolation_s, self._decel = board.extrapolation_s, tuple(board.stale_decel)
-        self.apply_lag = ApplyLag()
         self._clock = BoardClock()
         self._state: FollowerState | None = None
         self._reading = McuReading(t=0.0, position=_ZERO5, grippers=(GripState.OPEN, GripState.OPEN),
@@ -143,7 +87,6 @@ class SerialFollowerMcu:
             config.append(reply)
         self.config = config
         self._clock = BoardClock()  # a (re)connected board's clock starts afresh
-        self.apply_lag = ApplyLag()
 
     def set_gains(self, index: int, kp: float, ki: float, kd: float, safe_speed: float, max_accel: float) -> DriveConfig:
         """Set one drive's gains and limits; the board's read-back (raises BoardRefused when refused)."""
@@ -154,33 +97,17 @@ class SerialFollowerMcu:
 
     # ------------------------------------------------------------------ FollowerMcu
     def set_targets(self, position, velocity=None, accel=None) -> None:
-        """The targets for the reading's board time, led by the line's measured apply lag: the board
-        runs a setpoint from its first tick after arrival as if it were for that tick (its
-        extrapolation starts there), so the host sends where the references will be by then."""
-        t_ref = self._reading.t
-        lead = self.apply_lag.lead_s()
-        velocity = _ZERO5 if velocity is None else velocity
-        accel = _ZERO5 if accel is None else accel
-        if lead > 0.0:
-            led = [coast(Axis(p, v, a), lead, self._extrapolation_s, d)
-                   for p, v, a, d in zip(position, velocity, accel, self._decel)]
-            targets = (tuple(x.p for x in led), tuple(x.v for x in led), tuple(x.a for x in led))
-        else:
-            targets = (tuple(position), tuple(velocity), tuple(accel))
-        self._last_targets = (targets, t_ref)
-        self._send_setpoint(targets, t_ref)
+        targets = (tuple(position), _ZERO5 if velocity is None else tuple(velocity),
+                   _ZERO5 if accel is None else tuple(accel))
+        self._last_targets = targets
+        self.link.send(FollowerSetpoint(*targets, grippers=self._grippers))
 
     def set_grippers(self, cart_closed: bool, forward_closed: bool) -> None:
         bits = int(bool(cart_closed)) | int(bool(forward_closed)) << 1
         if bits != self._grippers:
             self._grippers = bits
             if self._last_targets is not None:  # every setpoint carries them; a change goes out at once
-                self._send_setpoint(*self._last_targets)
-
-    def _send_setpoint(self, targets: tuple, t_ref: float) -> None:
-        seq = self.link.send(FollowerSetpoint(*targets, grippers=self._grippers))
-        if seq is not None:
-            self.apply_lag.sent(seq, t_ref)
+                self.link.send(FollowerSetpoint(*self._last_targets, grippers=bits))
 
     def hold(self) -> None:
         self.link.send(Hold())
@@ -217,9 +144,7 @@ class SerialFollowerMcu:
             return
         state = latest[0]
         self._state = state
-        t = self._clock.seconds(state.board_time_us)
-        self.apply_lag.state(t, state.applied_seq)
-        self._reading = reading_from_state(state, t, self.count_size)
+        self._reading = reading_from_state(state, self._clock.seconds(state.board_time_us), self.count_size)
 
     def read(self) -> McuReading:
         return self._reading
@@ -337,7 +262,7 @@ def device_from_args(args, limits: JointLimits, fallback):
     config = config_from_args(args, limits)
     link = SerialLink.open(spec, BoardKind.FOLLOWER, FLAG, FollowerState)
     try:
-        device = SerialMechanismDevice(config, SerialFollowerMcu(link, config.drives, config.mcu_config()))
+        device = SerialMechanismDevice(config, SerialFollowerMcu(link, config.drives))
         device.home(HOMING_TIMEOUT_S)
     except RuntimeError as exc:
         link.close()
@@ -348,5 +273,5 @@ def device_from_args(args, limits: JointLimits, fallback):
     return device
 
 
-__all__ = ["ApplyLag", "SerialFollowerMcu", "SerialMechanismDevice", "BoardClock", "reading_from_state", "device_from_args",
+__all__ = ["SerialFollowerMcu", "SerialMechanismDevice", "BoardClock", "reading_from_state", "device_from_args",
            "serial_limits", "is_serial"]

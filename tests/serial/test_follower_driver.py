@@ -11,8 +11,7 @@ import pytest
 
 from follower_site.board_emulator import FollowerBoard
 from follower_site.mechanism_device import SIM_START, MechanismConfig
-from follower_site.serial_device import (MAX_LEAD_S, ApplyLag, SerialFollowerMcu, SerialMechanismDevice,
-                                         device_from_args)
+from follower_site.serial_device import SerialFollowerMcu, SerialMechanismDevice, device_from_args
 from telecath.core.errors import UserError
 from telecath.core.joints import JointLimits, Joints
 from tests.serial._support import emulated, event_time, wait_until
@@ -75,51 +74,8 @@ def test_homes_and_tracks_through_the_emulated_board(tmp_path):
             status = device.link_status(time.monotonic())
             assert status.connected and status.states > 500 and status.crc_errors == 0 and status.resyncs == 0
             assert status.board_errors == {}
-            lag = device.serial.apply_lag
-            assert lag.period_s == pytest.approx(1e-3, abs=1e-6)  # the board's tick, from its states' clock
-            ticks = round(lag.lead_s() / 1e-3)  # whole ticks; how many depends on the ticks' phase
-            assert ticks in range(5) and lag.lead_s() == pytest.approx(ticks * 1e-3, abs=1e-9)
         finally:
             device.close()
-
-
-def _lead_after(ticks_to_run: int, stalls: tuple[int, ...] = ()) -> float:
-    """ApplyLag's lead when the setpoint computed from the state of board tick k is first run at tick
-    k + ``ticks_to_run`` (reported by the state after it), and states k in ``stalls`` came 50 ticks late."""
-    lag = ApplyLag()
-    for k in range(200):
-        lag.sent(seq=k + 1, t_ref=k * 1e-3)
-        j = k + 1  # the state after tick j - 1
-        ran = j - 1 - ticks_to_run  # the setpoint whose first run was tick j - 1
-        delay = 50 if k in stalls else 0
-        lag.state((j + delay) * 1e-3 if delay else j * 1e-3, applied_seq=max(ran + 1, 0))
-    return lag.lead_s()
-
-
-def test_the_lead_is_the_whole_ticks_the_line_adds_and_ignores_an_odd_late_state():
-    assert _lead_after(0) == 0.0  # as in process: computed from a tick's state, run from that tick
-    assert _lead_after(1) == pytest.approx(1e-3)
-    assert _lead_after(2) == pytest.approx(2e-3)
-    assert _lead_after(2, stalls=(150, 170)) == pytest.approx(2e-3)  # the median: a stall is no line delay
-    assert _lead_after(9) == pytest.approx(MAX_LEAD_S)  # never past the board's extrapolation
-
-
-def test_targets_are_sent_led_along_their_velocity_and_acceleration(tmp_path):
-    with emulated(_board(), tmp_path) as (runtime, path, _):
-        link = SerialLink.open(PortSpec(path, text="serial:x"), BoardKind.FOLLOWER, "--follower-device", FollowerState)
-        try:
-            mcu = SerialFollowerMcu(link, CONFIG.drives, CONFIG.mcu_config())
-            mcu.apply_lag._lead = 2e-3  # as measured on a line two ticks long
-            sent = []
-            link.send = lambda message, handshake=False: sent.append(message)
-            mcu.set_targets((1.0, 2.0, 3.0, 4.0, 5.0), (10.0, 0.0, -10.0, 10.0, 0.0), (100.0, 0.0, 0.0, 100.0, -100.0))
-            (setpoint,) = sent
-            # p + v lead + a lead^2 / 2, v + a lead (the board's own extrapolation: sequencer.coast)
-            assert setpoint.position == pytest.approx((1.0202, 2.0, 2.98, 4.0202, 4.9998))
-            assert setpoint.velocity == pytest.approx((10.2, 0.0, -10.0, 10.2, -0.2))
-            assert setpoint.accel == pytest.approx((100.0, 0.0, 0.0, 100.0, -100.0))
-        finally:
-            link.close()
 
 
 def test_missing_port_is_a_one_line_error(tmp_path):
