@@ -122,13 +122,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def add_shaft_play_arguments(parser) -> None:
     """``--shaft-play-t/-r``: the shaft transmission's play (docs/catheter.md), for a follower or an experiment."""
-    parser.add_argument("--shaft-play-t", default=f"{DEFAULT_SHAFT_PLAY_T_MM:g}", metavar="MM",
+    parser.add_argument("--shaft-play-t", metavar="MM",
                         help="translational play between the feeder's grippers and the tip (the shaft slips under "
                              f"the feeder wiring's load; backlash, full width; default {DEFAULT_SHAFT_PLAY_T_MM:g}; "
                              "0: rigid)")
-    parser.add_argument("--shaft-play-r", default=f"{DEFAULT_SHAFT_PLAY_R_DEG:g}", metavar="DEG",
+    parser.add_argument("--shaft-play-r", metavar="DEG",
                         help="torsional play (wind-up) of the shaft between the rotator and the tip (backlash, full "
                              f"width; default {DEFAULT_SHAFT_PLAY_R_DEG:g}; 0: rigid)")
+
+
+def shaft_play(args: argparse.Namespace) -> tuple[float, float]:
+    """``--shaft-play-t/-r`` (mm, deg), their defaults where not given (``--wall vessel`` needs to know
+    whether they were: follower_site.vessel_device.check_rigid_shaft)."""
+    raw_t, raw_r = getattr(args, "shaft_play_t", None), getattr(args, "shaft_play_r", None)
+    play_t = DEFAULT_SHAFT_PLAY_T_MM if raw_t is None else parse_positive_float(raw_t, "--shaft-play-t", strict=False)
+    play_r = DEFAULT_SHAFT_PLAY_R_DEG if raw_r is None else parse_positive_float(raw_r, "--shaft-play-r", strict=False)
+    if play_t > 50 or play_r > 90:
+        raise UserError(f"--shaft-play-t/-r: at most 50 mm and 90 deg (a slack shaft, not a play), "
+                        f"got {play_t:g} mm, {play_r:g} deg")
+    return play_t, play_r
 
 
 def from_args(args: argparse.Namespace) -> CatheterSim | None:
@@ -142,13 +154,7 @@ def from_args(args: argparse.Namespace) -> CatheterSim | None:
     marker_g = parse_positive_float(getattr(args, "marker_g", "0"), "--marker-g", strict=False)
     if marker_g > 50:
         raise UserError(f"--marker-g: {marker_g:g} g would fold the 0.4 g active section; at most 50 g")
-    play_t = parse_positive_float(getattr(args, "shaft_play_t", DEFAULT_SHAFT_PLAY_T_MM), "--shaft-play-t",
-                                  strict=False)
-    play_r = parse_positive_float(getattr(args, "shaft_play_r", DEFAULT_SHAFT_PLAY_R_DEG), "--shaft-play-r",
-                                  strict=False)
-    if play_t > 50 or play_r > 90:
-        raise UserError(f"--shaft-play-t/-r: at most 50 mm and 90 deg (a slack shaft, not a play), "
-                        f"got {play_t:g} mm, {play_r:g} deg")
+    play_t, play_r = shaft_play(args)
     # start-up: the catheter model (scipy) loads only when the tip is simulated (not with --tip-rate 0)
     from sim.catheter.transmission import TransmissionParams
     from sim.tip_map_data import load_default_tip_map

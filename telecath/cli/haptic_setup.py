@@ -88,8 +88,9 @@ def follower_device(args: argparse.Namespace, limits):
         return ContactFollowerDevice(ContactEnvironment(wall=wall), limits=limits)
     # start-up: the vessel, the rod worker and the mechanism load only for --wall vessel
     from follower_site import mechanism_device
-    from follower_site.vessel_device import live_catheter, vessel_environment, vessel_mechanism
+    from follower_site.vessel_device import check_rigid_shaft, live_catheter, vessel_environment, vessel_mechanism
 
+    check_rigid_shaft(getattr(args, "shaft_play_t", None), getattr(args, "shaft_play_r", None))
     tip_rate = parse_positive_float(args.tip_rate, "--tip-rate", strict=False)
     if tip_rate == 0:
         raise UserError("--tip-rate: --wall vessel needs the catheter model (a rate > 0)")

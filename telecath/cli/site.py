@@ -266,7 +266,7 @@ def _run_site(args: argparse.Namespace, site: str, session: str, rate: float, du
         catheter = haptic_setup.follower_catheter(args, device)
         runtime = SiteRuntime("follower", session, transport, profile)
         node = FollowerSite(runtime, device, config, haptics=haptics, catheter=catheter,
-                            **_follower_control(args, runtime, catheter, safety.limits))
+                            **_follower_control(args, runtime, device, catheter, safety.limits))
 
     viewer = _start_dashboard(session, transport) if args.dashboard and not args.headless else None
     stop = StopFlag()
@@ -323,7 +323,7 @@ def _check_follower_control(args: argparse.Namespace) -> None:
         raise UserError(NEEDS_CATHETER)
 
 
-def _follower_control(args: argparse.Namespace, runtime, catheter, limits) -> dict:
+def _follower_control(args: argparse.Namespace, runtime, device, catheter, limits) -> dict:
     """FollowerSite's tip controller and tracker for ``--control closed`` (none for open).
 
     The controller is the one the lockstep experiments run (telecath.experiments.closed_loop): its
@@ -334,13 +334,13 @@ def _follower_control(args: argparse.Namespace, runtime, catheter, limits) -> di
         return {}
     if catheter is None:
         raise UserError(NEEDS_CATHETER)
+    from follower_site import catheter_sim
     from sim.tracker import SimulatedTracker
-    from telecath.experiments.closed_loop import ClosedLoopSettings, tip_controller
+    from telecath.experiments.closed_loop import ClosedLoopSettings, feeder_reach_mm, tip_controller
 
-    controller = tip_controller(ClosedLoopSettings(tracker=tracker), limits,
-                                parse_positive_float(args.shaft_play_t, "--shaft-play-t", strict=False),
-                                parse_positive_float(args.shaft_play_r, "--shaft-play-r", strict=False),
-                                parse_positive_float(args.marker_g, "--marker-g", strict=False))
+    controller = tip_controller(ClosedLoopSettings(tracker=tracker), limits, *catheter_sim.shaft_play(args),
+                                parse_positive_float(args.marker_g, "--marker-g", strict=False),
+                                feeder_reach_mm=feeder_reach_mm(device))
     return {"tip_control": controller, "tracker": SimulatedTracker(tracker)}
 
 

@@ -69,6 +69,16 @@ def controller_model(settings: ClosedLoopSettings, play_t_mm: float, play_r_deg:
     return TipModel.of(tip_map, knob, TransmissionParams.of(play_t_mm * play, play_r_deg * play))
 
 
+def feeder_reach_mm(device) -> float | None:
+    """The handler T a mechanism follower's feeder reaches without a regrip: its cart stroke from the
+    homed pose (T = 0, the cart at its rear end). None: a follower without a feeder."""
+    from follower_site.device import MechanismReporting
+
+    if not isinstance(device, MechanismReporting):
+        return None
+    return getattr(getattr(device, "config", None), "stroke_mm", None)
+
+
 def tip_controller(settings: ClosedLoopSettings, limits: JointLimits, play_t_mm: float, play_r_deg: float,
                    marker_g: float, feeder_reach_mm: float | None = None):
     """``feeder_reach_mm``: the handler T the follower's feeder reaches without a regrip (the mechanism's cart

@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from follower_site.catheter_sim import DEFAULT_SHAFT_PLAY_R_DEG, DEFAULT_SHAFT_PLAY_T_MM, add_shaft_play_arguments
+from follower_site.catheter_sim import add_shaft_play_arguments, shaft_play
 from follower_site.mechanism_device import follower_limits
 from sim.mocap import MocapConfig, MotionCapture
 from sim.scenario import POINT_WINDOW_S, ScenarioMotion, load_scenario
@@ -44,7 +44,7 @@ from telecath.core.errors import UserError
 from telecath.core.joints import JointLimits
 from telecath.core.messages import decoder_for
 from telecath.core.status import FollowerSummary, load_summary
-from telecath.core.units import parse_duration, parse_positive_float
+from telecath.core.units import parse_duration
 from telecath.experiments import metrics, report
 from telecath.experiments.supervisor import SitePair
 from transport.flags import (
@@ -272,8 +272,7 @@ def run_scenario(args: argparse.Namespace, scenario, run_dir: Path, limits, on_p
         try:
             sites.start_follower("--watchdog", args.watchdog, "--follower-device", args.follower_device,
                                  "--marker-g", f"{mocap_config.marker_g:g}",
-                                 "--shaft-play-t", str(getattr(args, "shaft_play_t", DEFAULT_SHAFT_PLAY_T_MM)),
-                                 "--shaft-play-r", str(getattr(args, "shaft_play_r", DEFAULT_SHAFT_PLAY_R_DEG)),
+                                 *_shaft_play_argv(args),
                                  "--summary", str(run_dir / "follower.json"), *_control_argv(args, control, "follower"))
             z = open_session(TransportConfig(connect=(endpoint,)))
             recorder = SessionRecorder(z, session, run_dir / "recording.mcap").start()
@@ -513,10 +512,13 @@ def _check_flags(args: argparse.Namespace) -> dict[str, float]:
             raise UserError("--jobs: only with --lockstep (the real-time mode runs one scenario at a time)")
         if args.jobs < 1:
             raise UserError(f"--jobs: must be >= 1, got {args.jobs}")
-    return {"translation_mm": parse_positive_float(getattr(args, "shaft_play_t", DEFAULT_SHAFT_PLAY_T_MM),
-                                                   "--shaft-play-t", strict=False),
-            "rotation_deg": parse_positive_float(getattr(args, "shaft_play_r", DEFAULT_SHAFT_PLAY_R_DEG),
-                                                 "--shaft-play-r", strict=False)}
+    play_t, play_r = shaft_play(args)
+    return {"translation_mm": play_t, "rotation_deg": play_r}
+
+
+def _shaft_play_argv(args: argparse.Namespace) -> list[str]:
+    play_t, play_r = shaft_play(args)
+    return ["--shaft-play-t", f"{play_t:g}", "--shaft-play-r", f"{play_r:g}"]
 
 
 def _cell_name(cell: dict[str, str]) -> str:

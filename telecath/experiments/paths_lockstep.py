@@ -41,7 +41,7 @@ from telecath.core.errors import UserError
 from telecath.core.joints import JointLimits
 from follower_site.report import follower_status, follower_summary
 from telecath.core.status import FollowerSummary
-from telecath.experiments.closed_loop import ClosedLoopSettings, tip_controller, tip_space
+from telecath.experiments.closed_loop import ClosedLoopSettings, feeder_reach_mm, tip_controller, tip_space
 from telecath.experiments.lockstep import LOCKSTEP_SESSION_ID, Channel, LockstepSites, gate_config, nominal_rtt
 from telecath.experiments.paths import RunData, analyze_run, check_start
 from transport.impairment import ImpairmentProfile
@@ -99,10 +99,8 @@ def build_sites(job: LockstepJob, motion: ScenarioMotion, flags: argparse.Namesp
     m2f, f2m = job.profile.spec_for(M2F, "command"), job.profile.spec_for(F2M, "feedback")
     closed = job.control == "closed"
     mechanism = isinstance(follower_device, MechanismReporting)
-    # the cart's stroke from the homed pose (T = 0, the cart at its rear end): T beyond it costs a regrip
-    reach = getattr(getattr(follower_device, "config", None), "stroke_mm", None) if mechanism else None
     controller = tip_controller(job.closed_loop, job.limits, job.shaft_play_t_mm, job.shaft_play_r_deg,
-                                float(flags.marker_g), feeder_reach_mm=reach) if closed else None
+                                float(flags.marker_g), feeder_reach_mm=feeder_reach_mm(follower_device)) if closed else None
     follower = FollowerCore(FollowerCoreConfig(safety=gate_config(m2f, job.watchdog_s, limits=job.limits)),
                             mechanism=mechanism, tip_control=controller)
     master = MasterCore(LOCKSTEP_SESSION_ID, MasterCoreConfig(rate_hz=job.rate_hz, control=job.control,

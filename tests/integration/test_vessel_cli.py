@@ -75,6 +75,8 @@ def test_contact_experiment_default_stays_the_lag_follower_on_the_tissue_wall_in
     (["--wall", "tissue", "--follower-device", "lag", "--rod", "off"], "--rod"),
     (["--wall", "vessel", "--tip-rate", "0"], "--tip-rate"),
     (["--wall", "vessel", "--wall-stiffness", "5000"], "--wall-stiffness"),
+    (["--wall", "vessel", "--shaft-play-t", "6"], "--shaft-play-t 6: --wall vessel runs a rigid shaft"),
+    (["--wall", "vessel", "--shaft-play-t", "0", "--shaft-play-r", "3"], "--shaft-play-r 3"),
 ])
 def test_follower_refuses_wall_flags_that_do_not_fit(flags, named):
     proc = run_cli("follower", *flags, "--duration", "1", timeout=60)
