@@ -25,7 +25,7 @@ from rich.table import Table
 
 from sim.scripted import MOTIONS, motion_by_name
 from telecath.cli.loop_flags import add_demo_loop_arguments, demo_loop_argv
-from telecath.cli.site import add_control_arguments, control_argv, tracker_config_from_args
+from telecath.cli.site import add_control_arguments, check_tracker_flags, control_argv
 from telecath.core.errors import UserError
 from telecath.core.status import (AnyStatus, FollowerStatus, FollowerSummary, LoopStatus, MasterStatus, MasterSummary,
                                   RttStatus, load_summary)
@@ -115,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
         if fault.at_s >= duration:
             raise UserError(f"--fault: {fault.kind}@{fault.at_s:g}s is not before the end (--duration {duration:g}s)")
     wall_argv = _wall_argv(args)
-    tracker_config_from_args(args)  # --control and the tracker flags, checked before a site starts
+    check_tracker_flags(args)  # --control and the tracker flags, checked before a site starts
     if any(f.kind == "stop-tracker" for f in faults) and args.control != "closed":
         raise UserError("--fault stop-tracker: needs --control closed (the tracker runs only then)")
     port = args.port or free_tcp_port()

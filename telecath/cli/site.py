@@ -40,6 +40,8 @@ CONTROL_MODES = ("open", "closed")
 TRACKER_FLAGS = {"--tracker-rate": ("40", "rate_hz"), "--tracker-latency": ("20ms", "latency_s"),
                  "--tracker-noise": ("0.5", "noise_mm"), "--tracker-dropout": ("0", "dropout")}
 NEVER_S = 1e9  # the end of an outage window without one: the tracker does not come back
+DEFAULT_HOLD_AFTER = "2s"  # --tracker-hold-after
+HOLD_AFTER_RANGE_S = (0.2, 60.0)  # above the 0.15 s fallback timeout; a minute of open loop at most
 
 
 def add_arguments(parser: argparse.ArgumentParser, name: str) -> None:
@@ -102,6 +104,10 @@ def add_control_arguments(parser: argparse.ArgumentParser, tracker: bool = True)
                                                          "(default 0.5)")
     g.add_argument("--tracker-dropout", metavar="P", help="--control closed: chance a sample is lost, e.g. 5%% or "
                                                           "0.05 (default 0)")
+    g.add_argument("--tracker-hold-after", metavar="DURATION",
+                   help="--control closed: a fallback to open loop (no tracker sample for 0.15 s) that lasts this "
+                        f"long HOLDs the follower (tracker_lost), {HOLD_AFTER_RANGE_S[0]:g}-{HOLD_AFTER_RANGE_S[1]:g} s "
+                        f"(default {DEFAULT_HOLD_AFTER}; follower_site/tip_control.py)")
     g.add_argument("--tracker-outage", action="append", default=[], metavar="START[,END]",
                    help="--control closed: the tracker delivers nothing from START to END after the follower starts "
                         "(no END: it never comes back; the follower falls back to open loop, then HOLDs "
@@ -118,7 +124,8 @@ def tracker_config_from_args(args: argparse.Namespace, start_s: float = 0.0):
     """The simulated tracker of ``--control closed`` (sim.tracker.TrackerConfig, outage windows shifted
     to start at ``start_s`` on the follower's clock); None with ``--control open`` (UserError if a
     tracker flag was given then)."""
-    given = [flag for flag in (*TRACKER_FLAGS, "--tracker-outage") if getattr(args, _dest(flag), None)]
+    given = [flag for flag in (*TRACKER_FLAGS, "--tracker-outage", "--tracker-hold-after")
+             if getattr(args, _dest(flag), None)]
     if control_from_args(args) == "open":
         if given:
             raise UserError(f"{given[0]}: needs --control closed")
@@ -145,6 +152,24 @@ _TRACKER_RANGES = {"rate_hz": "must be 40 to 250 Hz", "latency_s": "must be belo
                    "dropout": "must be below 100%"}
 
 
+def check_tracker_flags(args: argparse.Namespace) -> bool:
+    """UserError for a bad --control or --tracker-* flag; whether the control is closed."""
+    if tracker_config_from_args(args) is None:
+        return False
+    tracker_hold_after_s(args)
+    return True
+
+
+def tracker_hold_after_s(args: argparse.Namespace) -> float:
+    """``--tracker-hold-after`` (s): how long the closed loop may run open on its model before the HOLD."""
+    text = getattr(args, "tracker_hold_after", None) or DEFAULT_HOLD_AFTER
+    hold_after = parse_duration(text, "--tracker-hold-after")
+    low, high = HOLD_AFTER_RANGE_S
+    if not low <= hold_after <= high:
+        raise UserError(f"--tracker-hold-after: must be {low:g} to {high:g} s, got {text}")
+    return hold_after
+
+
 def _dest(flag: str) -> str:
     return flag.removeprefix("--").replace("-", "_")
 
@@ -163,7 +188,7 @@ def control_argv(args: argparse.Namespace, site: str) -> list[str]:
     tracker's for the follower."""
     argv = ["--control", args.control]
     if site == "follower":
-        for flag in TRACKER_FLAGS:
+        for flag in (*TRACKER_FLAGS, "--tracker-hold-after"):
             if getattr(args, _dest(flag), None):
                 argv += [flag, getattr(args, _dest(flag))]
         for window in args.tracker_outage:
@@ -318,8 +343,7 @@ NEEDS_CATHETER = "--control closed: the simulated tracker needs the catheter mod
 
 def _check_follower_control(args: argparse.Namespace) -> None:
     """UserError for bad --control/--tracker-* flags, or closed control without a catheter model."""
-    if tracker_config_from_args(args) is not None and parse_positive_float(args.tip_rate, "--tip-rate",
-                                                                           strict=False) == 0:
+    if check_tracker_flags(args) and parse_positive_float(args.tip_rate, "--tip-rate", strict=False) == 0:
         raise UserError(NEEDS_CATHETER)
 
 
@@ -338,7 +362,8 @@ def _follower_control(args: argparse.Namespace, runtime, device, catheter, limit
     from sim.tracker import SimulatedTracker
     from telecath.experiments.closed_loop import ClosedLoopSettings, feeder_reach_mm, tip_controller
 
-    controller = tip_controller(ClosedLoopSettings(tracker=tracker), limits, *catheter_sim.shaft_play(args),
+    settings = ClosedLoopSettings(tracker=tracker, fallback_hold_s=tracker_hold_after_s(args))
+    controller = tip_controller(settings, limits, *catheter_sim.shaft_play(args),
                                 parse_positive_float(args.marker_g, "--marker-g", strict=False),
                                 feeder_reach_mm=feeder_reach_mm(device))
     return {"tip_control": controller, "tracker": SimulatedTracker(tracker)}

@@ -38,6 +38,7 @@ class ClosedLoopSettings:
     model_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
     speed_fraction: float | None = CLOSED_SPEED_FRACTION
     marker_known: bool = False  # True: the controller's map has the marker too (its model is then exact)
+    fallback_hold_s: float = 2.0  # open loop on the model for this long without the tracker -> HOLD tracker_lost
 
 
 def tracker_config(rate_hz: float = AURORA_RATE_HZ, latency_s: float = DEFAULT_LATENCY_S,
@@ -88,7 +89,8 @@ def tip_controller(settings: ClosedLoopSettings, limits: JointLimits, play_t_mm:
 
     return TipController(controller_model(settings, play_t_mm, play_r_deg, marker_g), limits,
                          TipControlConfig(measurement_noise_cm=max(settings.tracker.noise_mm, 0.1) / 10.0,
-                                          feeder_reach_mm=feeder_reach_mm))
+                                          feeder_reach_mm=feeder_reach_mm,
+                                          fallback_hold_s=settings.fallback_hold_s))
 
 
 def tip_space():

@@ -27,6 +27,7 @@ TRACKED_STATUSES = 15  # closed-loop statuses (10 Hz polls) seen before the trac
 # 6 mm and 14 deg of shaft play are not in the master's design kinematics. Lockstep MEE closed loop is 0.6-2 mm,
 # open loop 6-15 mm; the bound is loose for a loaded 2-core box, where the follower's loop may skip ticks.
 MEDIAN_TIP_ERROR_CM = 0.5
+HOLD_AFTER_S = 1.0  # --tracker-hold-after: the fallback that long HOLDs the follower (default 2 s)
 
 
 def _poll(z, stop: threading.Event, seen: list) -> None:
@@ -49,7 +50,8 @@ def _wait(predicate, timeout_s: float, what: str) -> None:
 
 def test_both_sites_closed_the_tip_tracks_and_a_stopped_tracker_falls_back_then_holds(endpoint, tmp_path):
     follower = SiteProcess("follower", "--session", SESSION, "--listen", endpoint, "--rate", "500",
-                           "--watchdog", "300ms", "--control", "closed", summary=tmp_path / "follower.json")
+                           "--watchdog", "300ms", "--control", "closed", "--tracker-hold-after", f"{HOLD_AFTER_S:g}s",
+                           summary=tmp_path / "follower.json")
     master = z = None
     seen: list = []
     stop = threading.Event()
@@ -97,6 +99,8 @@ def test_both_sites_closed_the_tip_tracks_and_a_stopped_tracker_falls_back_then_
     lost = next(i for i, s in enumerate(statuses) if s.mode == "HOLD" and s.mode_reason == "tracker_lost")
     assert first_fallback < lost
     assert statuses[lost].tip_control.state == "lost" and statuses[lost].tip_control.tracker_lost == 1
+    # --tracker-hold-after: the HOLD came after that long in fallback, by the follower's own clock
+    assert statuses[lost].tip_control.fallback_s >= HOLD_AFTER_S, statuses[lost].tip_control
     assert not statuses[lost].tracker.alive and seen[lost][2] == []
     assert statuses[lost].tip_control.fallbacks >= 1
     # the simulated operator re-engages after a HOLD: without a tracker each engage falls back and HOLDs again
@@ -122,6 +126,9 @@ def switch_interval():
     ("follower", ["--control", "closed", "--tracker-dropout", "1"], "--tracker-dropout: must be below 100%"),
     ("follower", ["--control", "closed", "--tracker-outage", "4s,2s"], "--tracker-outage: END must be after START"),
     ("follower", ["--control", "closed", "--tip-rate", "0"], "--control closed: the simulated tracker needs"),
+    ("follower", ["--tracker-hold-after", "1s"], "--tracker-hold-after: needs --control closed"),
+    ("follower", ["--control", "closed", "--tracker-hold-after", "0.1s"], "--tracker-hold-after: must be 0.2 to 60 s"),
+    ("demo", ["--control", "closed", "--tracker-hold-after", "soon"], "--tracker-hold-after"),
     ("master", ["--control", "tip"], "--control: expected open or closed"),
     ("demo", ["--control", "closed", "--tracker-noise", "-1"], "--tracker-noise: must be a finite number >= 0"),
     ("demo", ["--tracker-outage", "3s"], "--tracker-outage: needs --control closed"),
