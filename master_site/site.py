@@ -140,7 +140,8 @@ class MasterSite:
             follower_mode=fb.mode.value if fb is not None else None,
             force=NamedForces.of(fb.force) if fb is not None else None,
             feedback_age_s=round(now - latest[1], 4) if latest is not None else None, seq=core.seq,
-            dropped=dict(core.dropped), alarms=list(core.alarms), device_link=device_link_status(self.device, now))
+            dropped=dict(core.dropped), alarms=list(core.alarms), device_link=device_link_status(self.device, now),
+            control=core.config.control)
 
     def summary(self) -> MasterSummary:
         self.rt.live = self.snapshot(self.rt.clock())

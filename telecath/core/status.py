@@ -223,6 +223,7 @@ class MasterStatus(SiteStatus, tag="master"):
     seq: int = 0
     dropped: dict[str, int] = {}  # feedback the core would not use, by reason (e.g. feedback:not_finite)
     alarms: list[str] = []  # latched: foreign_commands (the follower applied a command this master never sent)
+    control: str = "open"  # --control: open (joint setpoints) or closed (tip targets too)
 
 
 class HoldEvent(msgspec.Struct):

@@ -211,7 +211,8 @@ def _site_panel(site: str, status: AnyStatus | None, age: float | None, narrow: 
 def _site_rows(status: AnyStatus) -> list[tuple[str, str]]:
     if isinstance(status, MasterStatus):
         rows = [("handle", _joints(status.handle)), ("setpoint", _joints(status.setpoint)),
-                ("feedback", _forces(status.force)), ("fb age", _fmt(status.feedback_age_s, " s", 3))]
+                ("feedback", _forces(status.force)), ("fb age", _fmt(status.feedback_age_s, " s", 3)),
+                ("control", status.control)]
         if status.alarms:
             rows.append(("ALARM", ", ".join(status.alarms)))
         return rows

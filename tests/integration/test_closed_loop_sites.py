@@ -146,7 +146,7 @@ def test_bad_control_and_tracker_flags_are_one_line_errors_before_anything_start
 def test_the_dashboard_shows_the_control_mode_and_the_trackers_health_and_alerts_on_fallback():
     from rich.console import Console
 
-    from telecath.core.status import FollowerStatus, TipControlStatus, TrackerStatus
+    from telecath.core.status import FollowerStatus, MasterStatus, TipControlStatus, TrackerStatus
     from telecath.observe.dashboard import DashboardModel, render
 
     tracker = TrackerStatus(source="sim:aurora", rate_hz=40.0, samples=400, delivered=396, dropped=4,
@@ -169,3 +169,9 @@ def test_the_dashboard_shows_the_control_mode_and_the_trackers_health_and_alerts
     console = Console(width=120, height=60, record=True, color_system=None)
     console.print(render(model.snapshot(3.0), width=120))
     assert "control" in console.export_text() and "tracker " not in console.export_text()
+    # the master's panel says its --control too
+    model.ingest("master", MasterStatus(session="cl", t=3.0, mode="ENGAGED", control="closed"), 3.0)
+    console = Console(width=120, height=60, record=True, color_system=None)
+    console.print(render(model.snapshot(3.0), width=120))
+    master_panel = console.export_text().split("master")[1]
+    assert "control" in master_panel and "closed" in master_panel
