@@ -54,8 +54,13 @@ class MechanismConfig:
                     f"mechanism: limits.max_speed.{name} = {limit:g} exceeds what the drives that move "
                     f"together can follow ({allowed:.3g}); lower it (see drives.reference_speed_limits)")
         cart_safe = self.drives.cart_T.safe_speed
-        if self.sequencer_config().cart_return_speed > cart_safe:
+        sc = self.sequencer_config()
+        if sc.cart_return_speed > cart_safe:
             raise ValueError(f"mechanism: cart_return_speed exceeds the cart's safe speed {cart_safe:.3g} mm/s")
+        if sc.cart_accel != sc.max_accel.T_mm:  # the board brakes each drive's stale target at its own rate
+            raise ValueError(f"mechanism: sequencer.cart_accel ({sc.cart_accel:g}) must equal max_accel.T_mm "
+                             f"({sc.max_accel.T_mm:g}): after a host stall the board brakes the cart's and the "
+                             "handler's targets at these, and while both grip the shaft they must stop together")
 
     def sequencer_config(self) -> seq.SequencerConfig:
         if self.sequencer is not None:

@@ -228,3 +228,11 @@ def test_the_fault_log_keeps_the_newest_and_counts_them_all():
     totals = dev.feeder_summary()
     assert len(totals["faults"]) == FAULT_LOG_KEPT and totals["fault_count"] == 3 * FAULT_LOG_KEPT
     assert totals["faults"][-1]["fault"] == f"limit:test{3 * FAULT_LOG_KEPT - 1}"
+
+
+def test_the_cart_and_the_handler_must_brake_alike_after_a_host_stall():
+    """While both grip the shaft, a stalled host's board brakes the cart's and the handler's targets
+    at their own rates: different rates would pull the shaft apart, so the config refuses them."""
+    with pytest.raises(ValueError, match="cart_accel"):
+        MechanismConfig(sequencer=seq.SequencerConfig(cart_accel=500.0))
+    assert MechanismConfig(sequencer=seq.SequencerConfig(cart_accel=1000.0)).mcu_config().stale_decel[3] == 1000.0
