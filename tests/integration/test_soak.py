@@ -3,7 +3,7 @@ at 1 kHz over 50 ms delay and 10 % Gilbert–Elliott loss with a dashboard and a
 
 Asserted: nothing grows (resident memory of every process after the warm-up, with a looser bound
 than the benchmark's 10 MB: two minutes include more of the start-up's own growth) and nothing gets
-stuck (both sites ENGAGED at every sample, no HOLD but the known feeder desync of a loaded box). The follower's watchdog is 500 ms here, not 100 ms,
+stuck (both sites ENGAGED at every sample, no HOLD, no feeder fault). The follower's watchdog is 500 ms here, not 100 ms,
 so a host stall of a loaded CI box (a HOLD by design, tests/faults/) does not count as a soak
 failure. The loop p99 of the first and last windows is printed, not asserted: on a shared box it
 measures the neighbours (the benchmark compares it on a quiet machine).
@@ -30,11 +30,8 @@ def test_two_minutes_of_impaired_teleoperation_grow_nothing_and_never_hold(tmp_p
     assert set(result["rss_growth_mb"]) == {"master", "follower", "recorder", "dashboard"}
     for name, growth in result["rss_growth_mb"].items():
         assert growth is not None and growth < RSS_GROWTH_LIMIT_MB, (name, growth)
-    # A loaded box still makes the feeder fault desync:translation now and then (an open product bug:
-    # host ticks of 4-7 ms, the strict xfail in tests/follower_site/test_sequencer.py); any other HOLD
-    # fails the soak. The benchmark counts them all.
-    other_holds = [r for r in result["hold_reasons"] if r != "feeder:desync:translation"]
-    assert other_holds == [], result
+    # no HOLD at all: the feeder's desync on a loaded host (ticks of 4-7 ms) is fixed (docs/follower.md)
+    assert result["hold_reasons"] == [] and result["feeder_faults"] == [], result
     assert result["not_engaged_samples"] == {"master": 0, "follower": 0}, result
     # the impairment was really there: the loss measured on the command stream is about the 10 % asked
     assert 0.05 < result["link_loss"]["follower"]["master/command"] < 0.15, result["link_loss"]
