@@ -17,9 +17,9 @@ SHORTEST_S = 9.0
 pytestmark = pytest.mark.slow
 
 
-def mechanism_contact(coupling, spec=ImpairmentSpec(), seed=1, duration_s=SHORTEST_S):
+def mechanism_contact(coupling, spec=ImpairmentSpec(), seed=1, duration_s=SHORTEST_S, rod="inline"):
     m, f = simulate_contact(ContactRun(coupling=coupling, m2f=spec, f2m=spec, seed=seed, duration_s=duration_s,
-                                       follower_device="mechanism", wall="vessel", rod="inline"))
+                                       follower_device="mechanism", wall="vessel", rod=rod))
     return m, f, analyze_traces(m, f, wall_mm=10.0, delay_m2f_s=spec.delay_s)
 
 
@@ -29,7 +29,9 @@ def tdpa_no_delay():
 
 
 def test_direct_is_unstable_with_100_ms_delay_on_the_mechanism():
-    _m, _f, r = mechanism_contact("direct", DELAY_100)
+    """With the tip map: direct's oscillation is the coupling's; under it the live rod's solver
+    diverges (overflow warnings) and the run took twice as long for the same verdict."""
+    _m, _f, r = mechanism_contact("direct", DELAY_100, rod="off")
     assert r["verdict"] == "unstable"
     assert min(r["energy_min_j"].values()) < -1e-2
 
