@@ -182,7 +182,8 @@ class FollowerCore:
                 continue
             if self.mode in FOLLOWING and self.gate.watchdog_expired(t_recv):
                 self.machine.go(now, Mode.HOLD, "watchdog")  # it expired before this command arrived
-            verdict = self.gate.check(cmd, t_recv, measured, self.mode, lambda sid: self.master_alive(sid, now))
+            verdict = self.gate.check(cmd, t_recv, self._engage_reference(cmd, measured), self.mode,
+                                      lambda sid: self.master_alive(sid, now))
             if isinstance(verdict, Verdict):
                 accepted.append((cmd, t_recv))
             if verdict is Verdict.RELEASE:
@@ -198,6 +199,14 @@ class FollowerCore:
                 closed = cmd.control == "closed" and cmd.tip_target_cm is not None
                 self._tip_target, self._tip_setpoint = (cmd.tip_target_cm, cmd.setpoint) if closed else (None, None)
         return setpoint, coupling_in
+
+    def _engage_reference(self, cmd: MasterCommand, measured: Joints) -> Joints:
+        """Where an engaging command must be (within max_engage_jump): the follower's joints, or, for a
+        closed-loop command while the follower tracks a closed-loop setpoint, that setpoint (its tip
+        target is where the tip is; the joints hold the controller's corrections, up to 6 mm / 14 deg)."""
+        if cmd.control == "closed" and self._tip_setpoint is not None:
+            return self._tip_setpoint
+        return measured
 
     @property
     def tip_target(self) -> tuple[float, float, float] | None:
@@ -294,7 +303,7 @@ class FollowerCore:
                         force=reading.force, measured=reading.measured, command_seq=self.applied_seq, mode=self.mode,
                         engage_epoch=self.gate.engage_epoch,
                         coupling=self.haptics.packet() if self.haptics is not None else None,
-                        follower_id=self.instance_id)
+                        follower_id=self.instance_id, tip_setpoint=self._tip_setpoint)
 
     def tracking_error_rms(self) -> dict[str, float | None]:
         """RMS of (setpoint - measured) per DOF over the ENGAGED ticks (interface units)."""

@@ -248,10 +248,13 @@ class MasterCore:
         return self._repressed or (auto is not None and now - self.machine.since >= auto)
 
     def _enter_engaging(self, now: float, reason: str) -> None:
-        """Index: the engaged setpoint is exactly where the follower is until it confirms."""
+        """Index: the engaged setpoint is exactly where the follower is until it confirms (closed control:
+        the setpoint whose tip target it tracks, when its feedback says one)."""
         self.engage_epoch += 1
         self.follower_id = self.feedback[0].follower_id
-        self._index_point = self.feedback[0].measured
+        fb = self.feedback[0]
+        closed = self.config.control == "closed" and fb.tip_setpoint is not None
+        self._index_point = fb.tip_setpoint if closed else fb.measured
 
     def _enter_follower_hold(self, now: float, reason: str) -> None:
         self._repressed = False

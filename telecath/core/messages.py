@@ -112,11 +112,15 @@ class Feedback(msgspec.Struct, kw_only=True):
     version: int = PROTOCOL_VERSION
     coupling: CouplingPacket | None = None  # the follower port's coupling values (docs/coupling.md)
     follower_id: str = ""  # random per follower process: a restarted follower has a new one
+    # closed control: the setpoint of the last applied closed-loop command, whose tip target the follower
+    # tracks (its joints are the controller's, not the setpoint): a closed-loop engage indexes on it
+    tip_setpoint: Joints | None = None
 
     def is_finite(self) -> bool:
         """Every number the master uses is finite."""
         return (math.isfinite(self.t_send) and self.force.is_finite() and self.measured.is_finite()
-                and (self.coupling is None or self.coupling.is_finite()))
+                and (self.coupling is None or self.coupling.is_finite())
+                and (self.tip_setpoint is None or self.tip_setpoint.is_finite()))
 
 
 class Heartbeat(msgspec.Struct, kw_only=True):

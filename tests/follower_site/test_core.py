@@ -2,6 +2,7 @@
 
 import math
 
+import msgspec
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -381,3 +382,27 @@ def test_a_command_that_arrives_after_the_watchdog_expired_finds_the_follower_in
     out = d.at(0.15, cmd(2, 0.15, setpoint=Joints(0.5, 0, 0)))  # the first tick after the freeze
     assert d.mode == Mode.HOLD and d.core.hold_reason == "watchdog" and out.device.servo is None
     assert d.core.gate.drops["needs_reengage"] == 1
+
+
+def closed_cmd(seq, t, setpoint, epoch=1):
+    return msgspec.structs.replace(cmd(seq, t, setpoint=setpoint, epoch=epoch), control="closed",
+                                   tip_target_cm=(1.0, 2.0, 3.0))
+
+
+def test_a_closed_loop_reengage_is_checked_against_the_tracked_setpoint_not_the_joints():
+    """In closed control the joints hold the controller's corrections (up to 6 mm / 14 deg off the
+    setpoint): an engage at the joints would move the tip target by that much; one at the tracked
+    setpoint leaves it where the tip is."""
+    d = Driver(watchdog_s=0.1)
+    tracked, corrected = Joints(10.0, 20.0, 30.0), Joints(15.0, 30.0, 30.0)
+    d.at(0.0, closed_cmd(1, 0.0, tracked), measured=tracked)
+    out = d.at(0.05, closed_cmd(2, 0.05, tracked), measured=corrected)
+    assert d.mode == Mode.ENGAGED and out.feedback.tip_setpoint == tracked
+    d.at(0.2)
+    assert d.mode == Mode.HOLD and d.at(0.21).feedback.tip_setpoint == tracked  # still said in HOLD
+    d.at(0.3, closed_cmd(3, 0.3, corrected, epoch=2))
+    assert d.mode == Mode.HOLD and d.core.gate.drops["jump"] == 1
+    d.at(0.31, closed_cmd(4, 0.31, tracked, epoch=2))
+    assert d.mode == Mode.ENGAGED
+    # an open-loop command is the joints' again, and the feedback stops naming a tracked setpoint
+    assert d.at(0.32, cmd(5, 0.32, setpoint=tracked, epoch=2)).feedback.tip_setpoint is None

@@ -1,5 +1,6 @@
 """MasterCore without Zenoh: engage and indexing, clutch, follower HOLD and loss, every transition."""
 
+import msgspec
 import pytest
 
 from master_site.core import TRANSITIONS, MasterCore, MasterCoreConfig, MasterInbox, MasterMode, MasterReading
@@ -323,3 +324,14 @@ def test_a_vanished_follower_stays_lost_until_it_is_heard_again():
     assert d.mode == MasterMode.FOLLOWER_LOST
     d.at(0.06, d.feedback(mode=Mode.IDLE, epoch=0, session="", follower_id="f2"), presence=[True])
     assert d.mode == MasterMode.FOLLOWER_HOLD and d.events[-1].reason == "follower_back"
+
+
+def test_a_closed_loop_engage_indexes_on_the_setpoint_the_follower_tracks():
+    """In closed control the follower's joints are the controller's, not the setpoint whose tip target it
+    tracks; indexing on them would move the tip target by the controller's corrections."""
+    tracked, corrected = Joints(10.0, 20.0, 30.0), Joints(15.0, 30.0, 30.0)
+    for control, index in (("closed", tracked), ("open", corrected)):
+        d = Driver(scale=Joints(1.0, 1.0, 1.0), control=control)
+        fb = msgspec.structs.replace(d.feedback(corrected, Mode.HOLD, epoch=0), tip_setpoint=tracked)
+        out = d.at(0.0, fb)
+        assert d.mode == MasterMode.ENGAGING and out.command.setpoint == index, control
