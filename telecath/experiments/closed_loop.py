@@ -160,10 +160,18 @@ def approach_figure(plt, rows: list[dict], png) -> None:
                 ax.plot(got[i], got[j], style, color=color, mfc="none", label=mode if k == 0 else None)
             ax.annotate(",".join(f"{v:g}" for v in r["point"]), (ideal[i], ideal[j]), fontsize=7,
                         textcoords="offset points", xytext=(4, 4))
-        ax.set_xlabel(f"{plane[0]} (cm)")
-        ax.set_ylabel(f"{plane[2]} (cm)")
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.set_title(f"approaching: {plane}")
+        _label_plane(ax, plane, f"approaching: {plane}")
+    _save_planes(plt, fig, axes, png)
+
+
+def _label_plane(ax, plane: str, title: str) -> None:
+    ax.set_xlabel(f"{plane[0]} (cm)")
+    ax.set_ylabel(f"{plane[2]} (cm)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title(title)
+
+
+def _save_planes(plt, fig, axes, png) -> None:
     axes[0].legend(loc="best", fontsize=8)
     fig.tight_layout()
     fig.savefig(png, dpi=110)
@@ -216,14 +224,8 @@ def overlay_figure(plt, name: str, open_plot: dict, closed_plot: dict, png) -> N
                 label="open loop")
         ax.plot(closed_plot["measured"][:, i], closed_plot["measured"][:, j], "-", color="tab:blue", lw=0.8,
                 alpha=0.8, label="closed loop")
-        ax.set_xlabel(f"{plane[0]} (cm)")
-        ax.set_ylabel(f"{plane[2]} (cm)")
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.set_title(f"{name}: {plane}")
-    axes[0].legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(png, dpi=110)
-    plt.close(fig)
+        _label_plane(ax, plane, f"{name}: {plane}")
+    _save_planes(plt, fig, axes, png)
 
 
 def write_comparison(out, open_results: list[dict], closed_results: list[dict], settings: ClosedLoopSettings,
