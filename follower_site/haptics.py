@@ -69,15 +69,14 @@ def device_braking(device, rate_hz: float = 1000.0) -> tuple[tuple[float, float]
     (:func:`telecath.core.coupling.stopping_travel`), or None for a servo that stops where commanded.
 
     The mechanism's sequencer brakes its references at ``seq_config.max_accel``; the lag covers the
-    tick before the new target reaches the board, the tick the velocity estimate is old, the drive
-    behind its reference (the board feeds the reference's velocity forward; 2 tau for margin) and the
-    board's extrapolation of a target that stopped coming (a stalled host loop: it then brakes)."""
+    tick before the new target reaches the board, the tick the velocity estimate is old and the
+    drive behind its reference (the board feeds the reference's velocity forward; 2 tau for margin)."""
     seq_config = getattr(device, "seq_config", None)
     drives = getattr(getattr(device, "config", None), "drives", None)
     if seq_config is None or drives is None:
         return None
     taus = (drives.handler_T.tau_s, drives.handler_R.tau_s, drives.handler_B.tau_s)
-    return tuple((a * si, 2.0 / rate_hz + 2.0 * tau + seq_config.extrapolation_s)
+    return tuple((a * si, 2.0 / rate_hz + 2.0 * tau)
                  for a, si, tau in zip(seq_config.max_accel.as_tuple(), POSITION_SI, taus))
 
 

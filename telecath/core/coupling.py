@@ -607,11 +607,9 @@ class TdpaCoupling(_Law):
         # free space; not into a wall), or a long round trip's small tank would burn it.
         owed = weight * (abs(f_s) + 0.5 * p.force_jump_bound) * abs(drift)
         state, allowed = _budget(p, state, rtt_s, reserve + owed)
-        # Such a device moves at most (|v| + 2 decel T) T before the next command can act, T = dt + its lag
-        # (its reference may speed up by decel T, the servo catch up as much again; a late next tick is
-        # covered by the lag, which includes how long the board runs on a target that stopped coming).
-        horizon = dt + p.brake_lag_s
-        step_max = (abs(v_meas) + 2.0 * p.brake_decel * horizon) * horizon if p.brake_decel > 0 else None
+        # Such a device moves at most (|v| + 2 decel dt) dt in the next tick (its reference may speed up
+        # by decel dt, and the servo catch up as much again).
+        step_max = (abs(v_meas) + 2.0 * p.brake_decel * dt) * dt if p.brake_decel > 0 else None
         state, cut = _planned_step(p, state, lead, f_s, servo_response, max(0.0, allowed - reserve), step_max)
         if stop > 0 and cut != lead:
             # Cut: send the device no shorter than where its braking alone takes it; a command short
