@@ -62,6 +62,7 @@ class ContactFollowerDevice(LagFollowerDevice):
 # hand has moved, so b_m rises to 25 N s/m (0.1 N at the hand's 4 mm/s) towards a 1 s round trip.
 MECHANISM_PARAMS = (replace(DEFAULT_PARAMS[0], tdpa=replace(DEFAULT_PARAMS[0].tdpa, master_damping_long=25.0)),
                     *DEFAULT_PARAMS[1:])
+COUPLING_PARAMS_FOR = {"lag": DEFAULT_PARAMS, "mechanism": MECHANISM_PARAMS}  # by follower device kind
 
 
 def device_braking(device, rate_hz: float = 1000.0) -> tuple[tuple[float, float], ...] | None:

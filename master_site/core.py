@@ -30,7 +30,7 @@ import msgspec
 from master_site import mapping
 from master_site.haptics import MasterHaptics
 from telecath.core.coupling import DEFAULT_PARAMS, packet_to_wire
-from telecath.core.joints import Forces, Joints
+from telecath.core.joints import Forces, JointLimits, Joints
 from telecath.core.loop import elapsed_tick
 from telecath.core.machine import ModeHooks, ModeMachine, Transition
 from telecath.core.messages import Feedback, MasterCommand, Mode
@@ -69,6 +69,7 @@ class MasterCoreConfig:
     coupling_params: tuple = DEFAULT_PARAMS
     pedal_dofs: tuple[bool, bool, bool] = mapping.PEDAL_DOFS_DEFAULT  # DOFs the pedal clutches (T, R)
     rate_limit: bool = False  # limit the setpoint rate to what the follower accepts (mapping.FOLLOWER_SPEED)
+    follower_limits: JointLimits = JointLimits()  # setpoints stay in this range (the follower's default limits)
     control: str = "open"  # open: joint setpoints; closed: tip targets too (docs/closed_loop.md)
     tip_space: mapping.TipSpace | None = None  # the design kinematics for control = "closed"
 
@@ -107,7 +108,8 @@ class MasterCore:
         self.config = config
         self.period = 1.0 / config.rate_hz
         self.mapping_config = mapping.MappingConfig(scale=config.scale, pedal_dofs=config.pedal_dofs,
-                                                    max_speed=mapping.FOLLOWER_SPEED if config.rate_limit else None)
+                                                    max_speed=mapping.FOLLOWER_SPEED if config.rate_limit else None,
+                                                    limits=config.follower_limits)
         self.mapping = mapping.initial_state(self.mapping_config)
         self.haptics = MasterHaptics(config.coupling, config.coupling_params)
         self.machine: ModeMachine[MasterMode] = ModeMachine("master", MasterMode.IDLE, TRANSITIONS, {

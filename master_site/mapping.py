@@ -3,7 +3,7 @@
 The follower setpoint of DOF i is ``scale_i * handle_i + offset_i``. The offset is set at
 engage so the first setpoint equals where the follower is (no jump), and re-set whenever
 the pedal comes back down after indexing or a scale changes at run time, so the setpoint
-is continuous: the master's rail (about a third of the follower's travel) can command the
+is continuous (and kept inside the follower's range, ``limits``: past an edge it stops there): the master's rail (about a third of the follower's travel) can command the
 follower's whole travel by lifting the pedal, moving back, and pressing it again.
 
 The foot pedal clutches only the DOFs in ``pedal_dofs`` (translation and rotation, as on
@@ -28,6 +28,7 @@ class MappingConfig:
     scale: Joints = Joints(1.0, 1.0, 1.0)
     pedal_dofs: tuple[bool, bool, bool] = PEDAL_DOFS_DEFAULT
     max_speed: Joints | None = None  # setpoint rate limit per DOF (None: none); see FOLLOWER_SPEED
+    limits: JointLimits | None = None  # keep setpoints in the follower's range (None: unbounded)
 
     def __post_init__(self) -> None:
         for name, v in zip(("T", "R", "B"), self.scale.as_tuple()):
@@ -81,8 +82,20 @@ def step(config: MappingConfig, state: MappingState, handle: Joints, handle_velo
             rate[i] = max(-vmax[i], min(vmax[i], move / dt if dt > 0 else 0.0))
         sp[i] += move
         velocity[i] = s[i] * hv[i]
+    if config.limits is not None:
+        _keep_in_range(config.limits, sp, rate, velocity)
     new = replace(state, offset=Joints.of(off), setpoint=Joints.of(sp), clutched=clutched)
     return new, new.setpoint, Joints.of(rate), Joints.of(velocity)
+
+
+def _keep_in_range(limits: JointLimits, sp: list[float], rate: list[float], velocity: list[float]) -> None:
+    """A setpoint past the follower's range stops at its edge, like a wall, and the handle is disconnected
+    from the follower in that DOF until it comes back (rate and port velocity 0): the follower would drop
+    such a setpoint as out_of_range, and a run of them starves its watchdog into HOLD."""
+    for i, (lo, hi) in enumerate(zip(limits.lower.as_tuple(), limits.upper.as_tuple())):
+        if not lo <= sp[i] <= hi:
+            sp[i] = min(max(sp[i], lo), hi)
+            rate[i] = velocity[i] = 0.0
 
 
 def set_scale(state: MappingState, handle: Joints, dof: int, value: float) -> MappingState:

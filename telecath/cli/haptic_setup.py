@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-from follower_site.haptics import TRACE_FIELDS, ContactFollowerDevice, FollowerHaptics
+from follower_site.haptics import COUPLING_PARAMS_FOR, TRACE_FIELDS, ContactFollowerDevice, FollowerHaptics
 from follower_site.sim_device import LagFollowerDevice
 from master_site.haptic_device import HapticMasterDevice
 from master_site.haptics import MASTER_TRACE_FIELDS
@@ -40,6 +40,10 @@ def add_site_arguments(parser: argparse.ArgumentParser, name: str) -> None:
                        help="--hand contact: distance from the start to the wall, master mm (default 10)")
         g.add_argument("--rate-limit", action="store_true",
                        help="limit the setpoint rate to the follower's speed limits")
+        g.add_argument("--coupling-tuning", choices=tuple(COUPLING_PARAMS_FOR), default="mechanism",
+                       help="the follower device the coupling's parameters are tuned for: mechanism (default, the "
+                            "follower's default device: tdpa's master damping rises to 25 N s/m towards a 1 s round "
+                            "trip, to pay for the introducer friction) or lag (5 N s/m throughout)")
     else:
         g.add_argument("--wall", choices=WALL_KINDS,
                        help="simulate a wall: tissue (on the joint; needs --follower-device lag) or vessel (the live "
@@ -55,7 +59,8 @@ def add_site_arguments(parser: argparse.ArgumentParser, name: str) -> None:
 
 def master_parts(args: argparse.Namespace, config, device):
     """(config, device) with the coupling, trace and simulated hand applied."""
-    core = dataclasses.replace(config.core, coupling=args.coupling, rate_limit=args.rate_limit or args.hand is not None)
+    core = dataclasses.replace(config.core, coupling=args.coupling, coupling_params=COUPLING_PARAMS_FOR[args.coupling_tuning],
+                               rate_limit=args.rate_limit or args.hand is not None)
     config = dataclasses.replace(config, core=core, record_trace=bool(args.trace))
     if args.hand == "contact":
         wall = parse_wall_position(args.contact_at, "--contact-at")

@@ -125,6 +125,7 @@ def run_contact(args: argparse.Namespace) -> int:
                              "--watchdog", f"{watchdog * 1e3:g}ms", "--max-age", f"{max_age * 1e3:g}ms",
                              "--trace", str(log_dir / "follower.npz"), "--summary", str(log_dir / "follower.json"))
         sites.start_master("--duration", str(duration), "--hand", "contact", "--contact-at", repr(wall),
+                           "--coupling-tuning", args.follower_device,
                            "--trace", str(log_dir / "master.npz"), "--summary", str(log_dir / "master.json"))
         with stderr_progress() as progress:
             task = progress.add_task(f"contact, {args.coupling}", total=duration)

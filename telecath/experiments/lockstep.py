@@ -23,7 +23,7 @@ import numpy as np
 from follower_site.core import FollowerCore, FollowerCoreConfig, FollowerInbox
 from follower_site.device import FollowerDevice
 from follower_site.device_io import follower_tick
-from follower_site.haptics import MECHANISM_PARAMS, TRACE_FIELDS, ContactFollowerDevice, FollowerHaptics
+from follower_site.haptics import COUPLING_PARAMS_FOR, TRACE_FIELDS, ContactFollowerDevice, FollowerHaptics
 from follower_site.safety import SafetyConfig
 from master_site.core import MasterCore, MasterCoreConfig, MasterInbox
 from master_site.device import MasterDevice
@@ -32,7 +32,6 @@ from master_site.haptic_device import HapticMasterDevice
 from master_site.haptics import MASTER_TRACE_FIELDS, trace_row
 from sim.operator import ContactScript, ImpedanceOperator
 from sim.tissue import ContactEnvironment, TissueWall
-from telecath.core.coupling import DEFAULT_PARAMS
 from transport.impairment import ImpairmentModel, ImpairmentSpec
 
 LOCKSTEP_SESSION_ID = "lockstep"
@@ -145,7 +144,7 @@ class ContactRun:
     wall_stiffness: float = 1000.0
     duration_s: float = 12.0
     rate_hz: float = 1000.0
-    params: tuple | None = None  # None: the follower device's (DEFAULT_PARAMS; MECHANISM_PARAMS)
+    params: tuple | None = None  # None: the follower device's (follower_site.haptics.COUPLING_PARAMS_FOR)
     follower_phase: float = 0.5  # the follower ticks this fraction of a period after the master
     hiccup_prob: float = 0.0  # per tick and site: the chance that the site's loop stalls (a busy machine)
     hiccup_ticks: int = 5  # how many ticks a stall skips
@@ -163,7 +162,7 @@ def contact_sites(run: ContactRun) -> LockstepSites:
     follower_device = contact_follower_device(run)
     params = run.params
     if params is None:
-        params = MECHANISM_PARAMS if run.follower_device == "mechanism" else DEFAULT_PARAMS
+        params = COUPLING_PARAMS_FOR[run.follower_device]
     master = MasterCore(LOCKSTEP_SESSION_ID, MasterCoreConfig(rate_hz=run.rate_hz, coupling=run.coupling,
                                                               coupling_params=params, rate_limit=True))
     haptics = FollowerHaptics.for_device(run.coupling, follower_device, run.rate_hz, params, record=True)

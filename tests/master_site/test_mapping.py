@@ -3,7 +3,7 @@
 import pytest
 
 from master_site import mapping
-from telecath.core.joints import Joints
+from telecath.core.joints import JointLimits, Joints
 
 DT = 1e-3
 
@@ -57,3 +57,20 @@ def test_rate_limit_keeps_the_setpoint_within_the_followers_speed():
     s, sp, rate, _ = mapping.step(cfg, s, Joints(10.0, 0, 0), Joints.ZERO, True, DT)
     assert sp.T_mm == pytest.approx(mapping.FOLLOWER_SPEED.T_mm * DT)
     assert rate.T_mm == pytest.approx(mapping.FOLLOWER_SPEED.T_mm)
+
+
+def test_a_setpoint_past_the_followers_range_stops_at_its_edge_and_follows_again_on_the_way_back():
+    """The follower drops out-of-range setpoints; a run of them starved its watchdog into HOLD every 8 s
+    of a soak whose sweep took T a millimetre below 0 after an engage had absorbed the hand's motion."""
+    limits = JointLimits()
+    cfg = mapping.MappingConfig(limits=limits)
+    state = mapping.engage(cfg, mapping.initial_state(cfg), Joints(1.0, 0.0, 0.0), Joints.ZERO)
+    setpoints = []
+    for h in (0.5, 0.0, -0.5, -1.0, -0.5, 1.0, 1.5):  # the hand goes 2 mm below the follower's T = 0
+        state, setpoint, rate, velocity = mapping.step(cfg, state, Joints(h, 0.0, 0.0), Joints(-10.0, 0, 0),
+                                                       True, 0.001)
+        setpoints.append(setpoint.T_mm)
+        assert limits.position_violation(setpoint) is None
+    assert setpoints == [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.5]  # at the edge, then with the hand again, no jump
+    _, _, rate, velocity = mapping.step(cfg, state, Joints(-3.0, 0.0, 0.0), Joints(-10.0, 0, 0), True, 0.001)
+    assert rate.T_mm == 0.0 and velocity.T_mm == 0.0  # disconnected while past the edge
