@@ -9,7 +9,7 @@ Modes (``MasterMode``):
 
 * IDLE: not engaged yet. Pedal down with fresh feedback of a follower at rest (not ENGAGED) -> ENGAGING.
 * ENGAGING: the mapping is indexed to where the follower is (it never jumps) and engaged commands
-  go out on a new epoch, their setpoint held there; the follower confirming that epoch -> ENGAGED.
+  go out on a new epoch; the follower confirming that epoch -> ENGAGED.
 * ENGAGED: following. Pedal up (when it clutches every DOF) -> CLUTCH.
 * CLUTCH: the operator repositions the handle; pedal down -> ENGAGING.
 * FOLLOWER_HOLD: the follower held on our epoch (or never confirmed the engage). Leaving needs a
@@ -120,7 +120,6 @@ class MasterCore:
         self.engage_epoch = 0
         self.setpoint = Joints.ZERO
         self.follower_id = ""  # the follower process the current engage was indexed against
-        self._index_point = Joints.ZERO  # where the follower stood when the current engage was indexed
         self.feedback: tuple[Feedback, float] | None = None  # the newest, whoever the follower is bound to
         self._reading = MasterReading(Joints.ZERO)
         self._last_tick_at: float | None = None
@@ -162,13 +161,7 @@ class MasterCore:
             self._follower_present = inbox.presence[-1]
         self._transitions(now, reading, inbox.rtt_s or 0.0, any(not alive for alive in inbox.presence))
         velocity = port_velocity = Joints.ZERO
-        if self.mode == MasterMode.ENGAGING:
-            # re-indexed every tick until confirmed: whichever engaging command arrives first is where the
-            # follower stands (a congested link can drop the first ones); the handle's motion meanwhile is
-            # taken up like a clutch's
-            self.mapping = mapping.engage(self.mapping_config, self.mapping, reading.handle, self._index_point)
-            self.setpoint = self._index_point
-        elif self.sending:
+        if self.sending:
             self.mapping, self.setpoint, velocity, port_velocity = mapping.step(
                 self.mapping_config, self.mapping, reading.handle, reading.velocity, reading.pedal, self.period)
         self.seq += 1
@@ -250,13 +243,14 @@ class MasterCore:
         return self._repressed or (auto is not None and now - self.machine.since >= auto)
 
     def _enter_engaging(self, now: float, reason: str) -> None:
-        """Index: the engaged setpoint is exactly where the follower is until it confirms (closed control:
-        the setpoint whose tip target it tracks, when its feedback says one)."""
+        """Index: the first engaged setpoint is exactly where the follower is (closed control: the setpoint
+        whose tip target it tracks, when its feedback says one)."""
         self.engage_epoch += 1
         self.follower_id = self.feedback[0].follower_id
         fb = self.feedback[0]
         closed = self.config.control == "closed" and fb.tip_setpoint is not None
-        self._index_point = fb.tip_setpoint if closed else fb.measured
+        self.mapping = mapping.engage(self.mapping_config, self.mapping, self._reading.handle,
+                                      fb.tip_setpoint if closed else fb.measured)
 
     def _enter_follower_hold(self, now: float, reason: str) -> None:
         self._repressed = False

@@ -82,24 +82,6 @@ def test_engage_indexes_so_the_follower_does_not_jump_then_waits_for_its_confirm
         ("IDLE", "ENGAGING", "pedal_pressed"), ("ENGAGING", "ENGAGED", "follower_engaged")]
 
 
-def test_until_the_follower_confirms_an_engage_the_setpoint_stays_where_it_was_indexed():
-    """Engaging commands can be lost (a congested router drops the first ones after a partition):
-    whichever the follower receives first must still be where it stands, however the handle moved."""
-    d = Driver()
-    d.handle = Joints(10.0, 5.0, 0.0)
-    d.at(0.0, d.feedback(Joints(30.0, -20.0, 4.0), Mode.HOLD, epoch=0))
-    for k in range(1, 30):  # the handle sweeps on; no confirmation yet
-        d.handle = Joints(10.0 + 0.1 * k, 5.0 - 0.1 * k, 0.05 * k)
-        out = d.at(0.001 * k, d.feedback(Joints(30.0, -20.0, 4.0), Mode.HOLD, epoch=0))
-        assert d.mode == MasterMode.ENGAGING and out.command.engaged
-        assert out.command.setpoint == Joints(30.0, -20.0, 4.0) and out.command.velocity == Joints.ZERO
-    d.at(0.03, d.feedback(Joints(30.0, -20.0, 4.0), Mode.ENGAGED, epoch=1))
-    assert d.mode == MasterMode.ENGAGED
-    d.handle = d.handle + Joints(1.0, 1.0, 1.0)  # from here the handle's motion moves the follower
-    out = d.at(0.031, d.feedback(Joints(30.0, -20.0, 4.0), Mode.ENGAGED, epoch=1))
-    assert out.command.setpoint == Joints(32.0, -19.0, 5.0)
-
-
 def test_stale_feedback_does_not_index_an_engage():
     d = Driver()
     d.core.step(0.0, MasterInbox([(d.feedback(), 0.0)]), MasterReading(Joints.ZERO, pedal=False))
