@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from master_site.encoder import DEFAULT_WINDOW_S, EncoderFit
 from telecath.core.coupling import FORCE_SI, POSITION_SI
 from telecath.core.joints import Forces, Joints
 
@@ -90,14 +91,16 @@ def axis_step(p: AxisParams, extra_mass: float, q: float, qd: float, force: floa
 class HapticMasterDevice:
     """The simulated master device held by a simulated operator (``ImpedanceOperator``).
 
-    ``measured_js`` is quantized to encoder counts; ``measured_jv`` is the quantized
-    position's finite difference through a first-order low-pass (``velocity_cutoff_hz``).
+    ``measured_js`` is quantized to encoder counts; ``measured_jv`` is the slope of the quantized
+    positions over the last ``velocity_window_s`` of simulated time (:class:`master_site.encoder.EncoderFit`,
+    the estimator the serial driver of the real handle uses).
     ``servo_jf`` clips each DOF to its motor's stall force/torque. Interface units out
     (mm, deg; N, mN·m in).
     """
 
     def __init__(self, operator, axes: tuple[AxisParams, AxisParams, AxisParams] = MASTER_AXES,
-                 initial: Joints = Joints.ZERO, velocity_cutoff_hz: float = 40.0, max_substep_s: float = 2.5e-4):
+                 initial: Joints = Joints.ZERO, velocity_window_s: float = DEFAULT_WINDOW_S,
+                 max_substep_s: float = 2.5e-4):
         self.operator = operator
         self.axes = axes
         self._q = [v * s for v, s in zip(initial.as_tuple(), POSITION_SI)]
@@ -105,7 +108,7 @@ class HapticMasterDevice:
         self._force = [0.0, 0.0, 0.0]
         self._t0: float | None = None
         self._t_last: float | None = None
-        self._cutoff = velocity_cutoff_hz
+        self._velocity = EncoderFit(velocity_window_s)
         self._max_substep = max_substep_s
         self._meas = self._quantized()
         self._vel = [0.0, 0.0, 0.0]
@@ -149,12 +152,8 @@ class HapticMasterDevice:
                 self._q[i], self._qd[i] = axis_step(axis, masses[i], self._q[i], self._qd[i],
                                                     hand[i] + self._force[i], h)
         self.operator_force = hand
-        meas = self._quantized()
-        alpha = 1.0 - math.exp(-2 * math.pi * self._cutoff * dt_total)
-        for i in range(3):
-            raw = (meas[i] - self._meas[i]) / dt_total
-            self._vel[i] += alpha * (raw - self._vel[i])
-        self._meas = meas
+        self._meas = self._quantized()
+        self._vel = self._velocity.update(self.t, self._meas)
 
     def close(self) -> None:
         pass

@@ -70,3 +70,25 @@ def test_the_hand_pulls_the_handle_to_its_target_and_the_pedal_follows_the_foot(
     assert dev.pedal_pressed()
     assert dev.true_js().T_mm == pytest.approx(5.0, abs=0.6)  # Coulomb friction / hand stiffness
     assert abs(dev.measured_jv().T_mm) < 1.0
+
+
+def test_the_velocity_of_a_steadily_moved_handle_reads_its_speed_between_encoder_counts():
+    """One T count (75 µm) every 5 ms at 15 mm/s: differenced per 1 ms tick and low-passed at 40 Hz the
+    estimate swung from 7 to 23 mm/s at the counts; the encoder fit (the serial driver's too) stays near
+    the handle's true speed (which the hand's grip makes sway a little, most on the light knob)."""
+    def ramp(t):
+        return Joints(15.0 * t, 37.0 * t, 30.0 * t), Joints(15.0, 37.0, 30.0)
+
+    dev = HapticMasterDevice(ImpedanceOperator(ramp))
+    errors = []
+    previous = dev.true_js()
+    for k in range(1801):  # the knob reaches its 60 deg end stop at 2 s
+        dev.update(k * 1e-3)
+        true = dev.true_js()
+        if k >= 800:  # after the hand has brought the handle up to speed
+            speed = ((a - b) / 1e-3 for a, b in zip(true.as_tuple(), previous.as_tuple()))
+            errors.append([abs(e - v) for e, v in zip(dev.measured_jv().as_tuple(), speed)])
+        previous = true
+    for i, (axis, speed) in enumerate((("T_mm", 15.0), ("R_deg", 37.0), ("B_deg", 30.0))):
+        worst = max(e[i] for e in errors)
+        assert worst < 0.12 * speed, (axis, worst)
