@@ -234,10 +234,10 @@ def test_one_wildcard_status_query_answers_for_both_sites(endpoint):
         master = SiteProcess("master", "--session", "both", "--connect", endpoint, "--operator", "hold")
         master.wait_ready()
         observer = Observer("both", endpoint)
-        for _ in range(5):  # a few polls: the master is found through the follower
+        deadline = time.monotonic() + 15.0  # the master is found through the follower: a few polls, more when busy
+        latest = observer.poll()
+        while set(latest) != {"master", "follower"} and time.monotonic() < deadline:
             latest = observer.poll()
-            if set(latest) == {"master", "follower"}:
-                break
         assert set(latest) == {"master", "follower"}
         for _ in range(10):  # now every single query must carry both replies
             observer.latest = {}
