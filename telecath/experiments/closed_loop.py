@@ -111,36 +111,36 @@ PLANES = ("x-y", "x-z", "y-z")
 def comparison_rows(open_results: list[dict], closed_results: list[dict]) -> list[dict]:
     """One row per (cell, path scenario, plane): open and closed MEE/MAE (time-aligned, cm) and the ratio."""
     rows = []
+    for label, name, o, c in _paired_scenarios(open_results, closed_results, "time_aligned"):
+        for plane in PLANES:
+            oe, ce = o["time_aligned"][plane], c["time_aligned"][plane]
+            rows.append({"cell": label, "scenario": name, "plane": plane,
+                         "open_mee_cm": oe["mee_cm"], "open_mae_cm": oe["mae_cm"],
+                         "closed_mee_cm": ce["mee_cm"], "closed_mae_cm": ce["mae_cm"],
+                         "ratio": oe["mee_cm"] / ce["mee_cm"] if ce["mee_cm"] > 0 else None,
+                         "closed_holds": c.get("follower_holds")})
+    return rows
+
+
+def _paired_scenarios(open_results: list[dict], closed_results: list[dict], key: str):
+    """(cell label, scenario name, open result, closed result) for each scenario both runs have with ``key``."""
     for o_cell, c_cell in zip(open_results, closed_results):
         label = ", ".join(f"{k}={v}" for k, v in o_cell["cell"].items()) or impairment_label(o_cell.get("impairment"))
         for name, o in o_cell["scenarios"].items():
             c = c_cell["scenarios"].get(name)
-            if c is None or "time_aligned" not in o:
-                continue
-            for plane in PLANES:
-                oe, ce = o["time_aligned"][plane], c["time_aligned"][plane]
-                rows.append({"cell": label, "scenario": name, "plane": plane,
-                             "open_mee_cm": oe["mee_cm"], "open_mae_cm": oe["mae_cm"],
-                             "closed_mee_cm": ce["mee_cm"], "closed_mae_cm": ce["mae_cm"],
-                             "ratio": oe["mee_cm"] / ce["mee_cm"] if ce["mee_cm"] > 0 else None,
-                             "closed_holds": c.get("follower_holds")})
-    return rows
+            if c is not None and key in o:
+                yield label, name, o, c
 
 
 def approach_rows(open_results: list[dict], closed_results: list[dict]) -> list[dict]:
     """One row per (cell, approaching scenario, point): the distance of the dwell's end to the ideal point
     (cm), open and closed, and where each got to (mean over repeats, world cm)."""
     rows = []
-    for o_cell, c_cell in zip(open_results, closed_results):
-        label = ", ".join(f"{k}={v}" for k, v in o_cell["cell"].items()) or impairment_label(o_cell.get("impairment"))
-        for name, o in o_cell["scenarios"].items():
-            c = c_cell["scenarios"].get(name)
-            if c is None or "approach" not in o:
-                continue
-            for oa, ca in zip(o["approach"], c["approach"]):
-                rows.append({"cell": label, "scenario": name, "point": oa["point"], "ideal_cm": oa["ideal_cm"],
-                             "open_mean_cm": oa["mean_cm"], "closed_mean_cm": ca["mean_cm"],
-                             "open_error_cm": oa["error_to_ideal_cm"], "closed_error_cm": ca["error_to_ideal_cm"]})
+    for label, name, o, c in _paired_scenarios(open_results, closed_results, "approach"):
+        for oa, ca in zip(o["approach"], c["approach"]):
+            rows.append({"cell": label, "scenario": name, "point": oa["point"], "ideal_cm": oa["ideal_cm"],
+                         "open_mean_cm": oa["mean_cm"], "closed_mean_cm": ca["mean_cm"],
+                         "open_error_cm": oa["error_to_ideal_cm"], "closed_error_cm": ca["error_to_ideal_cm"]})
     return rows
 
 
