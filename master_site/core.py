@@ -245,9 +245,9 @@ class MasterCore:
     def _enter_engaging(self, now: float, reason: str) -> None:
         """Index: the first engaged setpoint is exactly where the follower is (closed control: the setpoint
         whose tip target it tracks, when its feedback says one)."""
-        self.engage_epoch += 1
-        self.follower_id = self.feedback[0].follower_id
         fb = self.feedback[0]
+        self.engage_epoch += 1
+        self.follower_id = fb.follower_id
         closed = self.config.control == "closed" and fb.tip_setpoint is not None
         self.mapping = mapping.engage(self.mapping_config, self.mapping, self._reading.handle,
                                       fb.tip_setpoint if closed else fb.measured)
