@@ -4,7 +4,7 @@ import itertools
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from follower_site import sequencer as seq
@@ -207,13 +207,17 @@ def test_random_operators_never_buckle_twist_or_drop_the_shaft(segments, stroke)
 
 @settings(max_examples=15, deadline=None)
 @given(segments=st.lists(st.tuples(st.floats(0.01, 0.3), st.floats(0.0, 40.0)), min_size=2, max_size=10))
+# a regrip passes through FORWARD_HOLD for a tick after the cart's return; sampled there, T was 16 of 17
+@example(segments=[(0.19921875, 1.0), (0.177734375, 1.0), (0.11328125, 17.0)])
 def test_reversals_mid_stroke_keep_the_cart_synchronized(segments):
-    """Back-and-forth translation (short stroke): the cart follows the handler both ways."""
+    """Back-and-forth translation (short stroke): the cart follows the handler both ways; at rest in
+    FORWARD_HOLD (not passing through it between a cart return and the next grip) T is at the target."""
     run = Run(device(8.0))
     for duration, t in segments:
         run.hold_for(duration, Joints(t, 0.0, 0.0), 0.002)
     run.hold_for(2.0, Joints(segments[-1][1], 0.0, 0.0), 0.002)
-    if run.dev.state.phase == seq.Phase.FORWARD_HOLD:
+    state = run.dev.state
+    if state.phase == seq.Phase.FORWARD_HOLD and state.t - state.since >= 0.1:
         assert run.dev.measured_js().T_mm == pytest.approx(segments[-1][1], abs=0.02)
 
 
