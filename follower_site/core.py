@@ -190,11 +190,11 @@ class FollowerCore:
                 if self.mode == Mode.ENGAGED:
                     self.machine.go(now, Mode.CLUTCH, "pedal_released")
             elif isinstance(verdict, Verdict):
+                setpoint, coupling_in = self.gate.last_setpoint, cmd.coupling  # in the follower's frame
                 if verdict is Verdict.ENGAGE:
                     self.machine.go(now, Mode.ENGAGED, f"engage:epoch {cmd.engage_epoch}")
                     self.engages.append(FollowerEngage(now, cmd.engage_epoch, cmd.seq, NamedJoints.of(measured),
-                                                       NamedJoints.of(cmd.setpoint)))
-                setpoint, coupling_in = cmd.setpoint, cmd.coupling
+                                                       NamedJoints.of(setpoint)))
                 self.applied_seq = cmd.seq
                 closed = cmd.control == "closed" and cmd.tip_target_cm is not None
                 self._tip_target, self._tip_setpoint = (cmd.tip_target_cm, cmd.setpoint) if closed else (None, None)
@@ -303,7 +303,8 @@ class FollowerCore:
                         force=reading.force, measured=reading.measured, command_seq=self.applied_seq, mode=self.mode,
                         engage_epoch=self.gate.engage_epoch,
                         coupling=self.haptics.packet() if self.haptics is not None else None,
-                        follower_id=self.instance_id, tip_setpoint=self._tip_setpoint)
+                        follower_id=self.instance_id, tip_setpoint=self._tip_setpoint,
+                        engage_seq=self.gate.engage_seq, engage_offset=self.gate.engage_offset)
 
     def tracking_error_rms(self) -> dict[str, float | None]:
         """RMS of (setpoint - measured) per DOF over the ENGAGED ticks (interface units)."""

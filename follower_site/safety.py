@@ -5,6 +5,11 @@ bound master session, newer than the last one, fresh, within joint and speed lim
 and (when engaging) close to where the follower already is. Anything else is dropped
 and counted by reason. The modes these verdicts move between live in
 :mod:`follower_site.core`; the gate reports when its watchdog has expired.
+
+An engage starts where the follower stands: when the engaging command's setpoint is elsewhere (the
+first commands of the engage were lost while the hand moved on), the difference becomes the engage
+offset, taken off every setpoint of the epoch until the master's commands say they are re-indexed for
+this engage (``MasterCommand.engage_seq``); the setpoint never steps (docs/protocol.md).
 """
 
 from __future__ import annotations
@@ -97,7 +102,9 @@ class CommandGate:
         self.engage_epoch = 0
         self.last_seq = 0
         self.last_valid_at: float | None = None
-        self.last_setpoint: Joints | None = None
+        self.last_setpoint: Joints | None = None  # the last applied setpoint, in the follower's frame
+        self.engage_seq = 0  # seq of the command the current engage was accepted on
+        self.engage_offset: Joints | None = None  # taken off setpoints until the master re-indexes (None: none)
         self._last_setpoint_t_send: float | None = None
         self.drops: Counter[str] = Counter()
         self.accepted = 0
@@ -124,7 +131,14 @@ class CommandGate:
             reason = self._motion(cmd, measured, mode, new_session)
         if isinstance(reason, str):
             return self.drop(reason)
-        return self._accept(cmd, t_recv, rebase, reason)
+        return self._accept(cmd, t_recv, rebase, reason, measured)
+
+    def follower_setpoint(self, cmd: MasterCommand) -> Joints:
+        """The command's setpoint in the follower's frame: less the engage offset, unless the command
+        is re-indexed for this engage."""
+        if self.engage_offset is None or cmd.engage_seq == self.engage_seq:
+            return cmd.setpoint
+        return cmd.setpoint - self.engage_offset
 
     def _binding(self, cmd: MasterCommand, mode: Mode, master_alive: Callable[[str], bool]) -> str | None:
         """Why a command of a session other than the bound one may not bind it (None: it may)."""
@@ -153,12 +167,13 @@ class CommandGate:
     def _motion(self, cmd: MasterCommand, measured: Joints, mode: Mode, new_session: bool) -> bool | str:
         """Range, speed, engage rules: whether the command engages, or why it is dropped."""
         cfg = self.config
-        if cfg.limits.position_violation(cmd.setpoint) is not None:
+        engaging = cmd.engaged and (new_session or cmd.engage_epoch != self.engage_epoch
+                                    or mode in (Mode.IDLE, Mode.CLUTCH))
+        setpoint = cmd.setpoint if engaging else self.follower_setpoint(cmd)
+        if cfg.limits.position_violation(setpoint) is not None:
             return "out_of_range"
         if cfg.limits.speed_violation(cmd.velocity) is not None:
             return "over_speed"
-        engaging = cmd.engaged and (new_session or cmd.engage_epoch != self.engage_epoch
-                                    or mode in (Mode.IDLE, Mode.CLUTCH))
         if mode == Mode.HOLD and cmd.engaged and not new_session and cmd.engage_epoch <= self.engage_epoch:
             return "needs_reengage"
         if engaging:
@@ -166,11 +181,11 @@ class CommandGate:
                 return "other_follower"
             if _exceeds(cmd.setpoint - measured, cfg.max_engage_jump):
                 return "jump"
-        elif cmd.engaged and self._implied_over_speed(cmd):
+        elif cmd.engaged and self._implied_over_speed(setpoint, cmd.t_send):
             return "over_speed"
         return engaging
 
-    def _accept(self, cmd: MasterCommand, t_recv: float, rebase: bool, engaging: bool) -> Verdict:
+    def _accept(self, cmd: MasterCommand, t_recv: float, rebase: bool, engaging: bool, measured: Joints) -> Verdict:
         if cmd.session_id != self.bound_session:
             if self.bound_session is not None:
                 self._retired.append(self.bound_session)
@@ -181,23 +196,37 @@ class CommandGate:
         self.accepted += 1
         self.last_seq = cmd.seq
         self.last_valid_at = t_recv
+        if engaging:
+            self._start_engage(cmd, measured)
+            setpoint = cmd.setpoint if self.engage_offset is None else measured
+        else:
+            setpoint = self.follower_setpoint(cmd)
+            if cmd.engage_seq == self.engage_seq:
+                self.engage_offset = None  # the master re-indexed for this engage: its setpoints are ours now
         if not cmd.engaged:
             return Verdict.RELEASE
-        if engaging:
-            self.engage_epoch = cmd.engage_epoch
-        self.last_setpoint = cmd.setpoint
+        self.last_setpoint = setpoint
         self._last_setpoint_t_send = cmd.t_send
         return Verdict.ENGAGE if engaging else Verdict.APPLY
 
-    def _implied_over_speed(self, cmd: MasterCommand) -> bool:
+    def _start_engage(self, cmd: MasterCommand, measured: Joints) -> None:
+        """Engage where the follower stands (``measured``: its engage reference). A setpoint elsewhere
+        (within max_engage_jump: the engage's first commands were lost while the hand moved on) is taken
+        off the epoch's setpoints until the master re-indexes. A closed-loop command's tip target cannot
+        be shifted in joints: it engages on its setpoint, as the gate allowed."""
+        self.engage_epoch, self.engage_seq = cmd.engage_epoch, cmd.seq
+        offset = cmd.setpoint - measured
+        self.engage_offset = None if cmd.control == "closed" or offset == Joints.ZERO else offset
+
+    def _implied_over_speed(self, setpoint: Joints, t_send: float) -> bool:
         """The step from the last applied setpoint over the sender's interval between them (an interval
         longer than the receiver's plus ``max_age_s`` was already dropped as ``future``)."""
         if self.last_setpoint is None or self._last_setpoint_t_send is None:
             return False
-        dt = cmd.t_send - self._last_setpoint_t_send
+        dt = t_send - self._last_setpoint_t_send
         if dt < self.config.min_rate_interval_s:
             dt = self.config.min_rate_interval_s
-        delta = cmd.setpoint - self.last_setpoint
+        delta = setpoint - self.last_setpoint
         allowed = self.config.limits.max_speed
         m = self.config.speed_margin
         return any(abs(d) / dt > m * vmax for d, vmax in zip(delta.as_tuple(), allowed.as_tuple()))

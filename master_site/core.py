@@ -9,7 +9,8 @@ Modes (``MasterMode``):
 
 * IDLE: not engaged yet. Pedal down with fresh feedback of a follower at rest (not ENGAGED) -> ENGAGING.
 * ENGAGING: the mapping is indexed to where the follower is (it never jumps) and engaged commands
-  go out on a new epoch; the follower confirming that epoch -> ENGAGED.
+  go out on a new epoch; the follower confirming that epoch -> ENGAGED. When the follower engaged on a
+  later command (the first ones lost), it reports the offset it holds and the mapping moves by it once.
 * ENGAGED: following. Pedal up (when it clutches every DOF) -> CLUTCH.
 * CLUTCH: the operator repositions the handle; pedal down -> ENGAGING.
 * FOLLOWER_HOLD: the follower held on our epoch (or never confirmed the engage). Leaving needs a
@@ -120,6 +121,7 @@ class MasterCore:
         self.engage_epoch = 0
         self.setpoint = Joints.ZERO
         self.follower_id = ""  # the follower process the current engage was indexed against
+        self.reindexed_for = 0  # the follower's engage (its engaging command's seq) the mapping is re-indexed for
         self.feedback: tuple[Feedback, float] | None = None  # the newest, whoever the follower is bound to
         self._reading = MasterReading(Joints.ZERO)
         self._last_tick_at: float | None = None
@@ -162,6 +164,7 @@ class MasterCore:
         self._transitions(now, reading, inbox.rtt_s or 0.0, any(not alive for alive in inbox.presence))
         velocity = port_velocity = Joints.ZERO
         if self.sending:
+            self._reindex()
             self.mapping, self.setpoint, velocity, port_velocity = mapping.step(
                 self.mapping_config, self.mapping, reading.handle, reading.velocity, reading.pedal, self.period)
         self.seq += 1
@@ -169,7 +172,7 @@ class MasterCore:
                                 velocity=velocity, engaged=self.sending, clutch=not reading.pedal,
                                 engage_epoch=self.engage_epoch,
                                 coupling=packet_to_wire(self.coupling.kind, self.coupling.packets),
-                                follower_id=self.follower_id, **self._tip_fields())
+                                follower_id=self.follower_id, engage_seq=self.reindexed_for, **self._tip_fields())
         return MasterOutput(command, self._render(now, port_velocity, dt, inbox.rtt_s), self.machine.take_events())
 
     def _tip_fields(self) -> dict:
@@ -227,6 +230,16 @@ class MasterCore:
         elif mode == MasterMode.ENGAGING and now - self.machine.since > cfg.engage_timeout_s + rtt_s:
             go(now, MasterMode.FOLLOWER_HOLD, "engage_timeout")
 
+    def _reindex(self) -> None:
+        """Once per follower engage: when the follower engaged on a command away from where it stood (the
+        engage's first commands were lost while the hand moved on), it follows our setpoints less that
+        offset; move the mapping by it so our setpoints are the follower's, and say so in the commands."""
+        fb = self.feedback[0] if self.feedback is not None else None
+        if (self._ours(fb) and fb.follower_id == self.follower_id and fb.engage_offset is not None
+                and fb.engage_seq != self.reindexed_for):
+            self.mapping = mapping.reindex(self.mapping, fb.engage_offset)
+            self.reindexed_for = fb.engage_seq
+
     def _at_rest(self) -> bool:
         """Out of IDLE or FOLLOWER_HOLD, an engage waits for feedback showing the follower standing
         still (not ENGAGED), so it indexes where the follower is. Feedback of a follower still ENGAGED
@@ -248,6 +261,7 @@ class MasterCore:
         fb = self.feedback[0]
         self.engage_epoch += 1
         self.follower_id = fb.follower_id
+        self.reindexed_for = 0
         closed = self.config.control == "closed" and fb.tip_setpoint is not None
         self.mapping = mapping.engage(self.mapping_config, self.mapping, self._reading.handle,
                                       fb.tip_setpoint if closed else fb.measured)

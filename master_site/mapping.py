@@ -1,7 +1,9 @@
 """Master -> follower motion mapping: per-DOF scale, clutch/indexing, rate limit. Pure (times passed in).
 
 The follower setpoint of DOF i is ``scale_i * handle_i + offset_i``. The offset is set at
-engage so the first setpoint equals where the follower is (no jump), and re-set whenever
+engage so the first setpoint equals where the follower is (no jump; when the follower engaged on a
+later command, the first ones lost, the master moves it once by what the follower reports, ``reindex``),
+and re-set whenever
 the pedal comes back down after indexing or a scale changes at run time, so the setpoint
 is continuous (and kept inside the follower's range, ``limits``: past an edge it stops there): the master's rail (about a third of the follower's travel) can command the
 follower's whole travel by lifting the pedal, moving back, and pressing it again.
@@ -48,6 +50,13 @@ def engage(config: MappingConfig, state: MappingState, handle: Joints, follower:
     """Index so that the setpoint equals the follower's position now."""
     offset = follower - handle.scaled(state.scale)
     return replace(state, offset=offset, setpoint=follower, clutched=(False, False, False))
+
+
+def reindex(state: MappingState, shift: Joints) -> MappingState:
+    """Move the mapping by ``-shift`` (offset and setpoint alike, so the setpoint moves on continuously
+    from there): the follower engaged ``shift`` short of the setpoint it was sent and holds that offset
+    until the master's setpoints include it."""
+    return replace(state, offset=state.offset - shift, setpoint=state.setpoint - shift)
 
 
 def initial_state(config: MappingConfig) -> MappingState:

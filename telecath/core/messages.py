@@ -63,6 +63,8 @@ class MasterCommand(msgspec.Struct, kw_only=True):
     follower_id: str = ""  # the follower process this engage was indexed against (its Feedback.follower_id)
     tip_target_cm: tuple[float, float, float] | None = None  # tip-space teleoperation: the desired tip (world cm)
     control: str = "open"  # "open": follow ``setpoint``; "closed": the follower tracks ``tip_target_cm``
+    # the follower's engage (its Feedback.engage_seq) this setpoint is re-indexed for; 0: not re-indexed
+    engage_seq: int = 0
 
 
 class FeederState(msgspec.Struct, kw_only=True):
@@ -115,12 +117,17 @@ class Feedback(msgspec.Struct, kw_only=True):
     # closed control: the setpoint of the last applied closed-loop command, whose tip target the follower
     # tracks (its joints are the controller's, not the setpoint): a closed-loop engage indexes on it
     tip_setpoint: Joints | None = None
+    engage_seq: int = 0  # seq of the command this epoch's engage was accepted on (0: none)
+    # until the master's commands are re-indexed for that engage: its setpoint minus where the follower
+    # stood (its first engaging commands were lost); the follower follows setpoints less this meanwhile
+    engage_offset: Joints | None = None
 
     def is_finite(self) -> bool:
         """Every number the master uses is finite."""
         return (math.isfinite(self.t_send) and self.force.is_finite() and self.measured.is_finite()
                 and (self.coupling is None or self.coupling.is_finite())
-                and (self.tip_setpoint is None or self.tip_setpoint.is_finite()))
+                and (self.tip_setpoint is None or self.tip_setpoint.is_finite())
+                and (self.engage_offset is None or self.engage_offset.is_finite()))
 
 
 class Heartbeat(msgspec.Struct, kw_only=True):

@@ -234,7 +234,8 @@ class HoldEvent(msgspec.Struct):
 
 class FollowerEngage(msgspec.Struct):
     """An engage the follower accepted: when (s, its clock), the epoch, the engaging command's seq,
-    where the follower stood and the command's setpoint (the jump it allowed is their difference,
+    where the follower stood and the setpoint it servoed to (where it stood: a command that arrived
+    elsewhere, the first ones lost, set the epoch's engage offset; a closed-loop one: its setpoint,
     within max_engage_jump)."""
 
     t: float

@@ -114,9 +114,9 @@ def test_watchdog_holds_then_only_a_new_epoch_leaves_hold():
     # Late commands of the old epoch never move it again.
     assert d.at(0.2, cmd(2, 0.19)).device.servo is None
     assert d.core.gate.drops["needs_reengage"] == 1 and d.mode == Mode.HOLD
-    # Re-engage with a new epoch, at the current position: accepted.
+    # Re-engage with a new epoch, near the current position: accepted, and it engages where it stands.
     out = d.at(0.3, cmd(3, 0.3, setpoint=Joints(0.2, 0, 0), epoch=2))
-    assert d.mode == Mode.ENGAGED and out.device.servo == Joints(0.2, 0, 0) and d.core.hold_since is None
+    assert d.mode == Mode.ENGAGED and out.device.servo == HERE and d.core.hold_since is None
     assert [e.reason for e in d.events] == ["engage:epoch 1", "watchdog", "engage:epoch 2"]
 
 
@@ -406,3 +406,39 @@ def test_a_closed_loop_reengage_is_checked_against_the_tracked_setpoint_not_the_
     assert d.mode == Mode.ENGAGED
     # an open-loop command is the joints' again, and the feedback stops naming a tracked setpoint
     assert d.at(0.32, cmd(5, 0.32, setpoint=tracked, epoch=2)).feedback.tip_setpoint is None
+
+
+# ----------------------------------------------------------------------------- engage offset (issue 13, item 8)
+def test_an_engage_on_a_later_command_servos_where_it_stands_and_follows_less_the_offset_until_reindexed():
+    """The first engaging commands were lost while the hand moved 0.3 mm: no step, the follower keeps the
+    difference, reports it, and drops it on the first command re-indexed for its engage."""
+    d = Driver()
+    out = d.at(0.0, cmd(7, 0.0, setpoint=Joints(0.3, 0.6, 0)))
+    assert d.mode == Mode.ENGAGED and out.device.servo == HERE
+    assert out.feedback.engage_seq == 7 and out.feedback.engage_offset == Joints(0.3, 0.6, 0)
+    out = d.at(0.001, cmd(8, 0.001, setpoint=Joints(0.31, 0.6, 0)))
+    assert out.device.servo.T_mm == pytest.approx(0.01) and out.device.servo.R_deg == 0.0
+    reindexed = msgspec.structs.replace(cmd(9, 0.002, setpoint=Joints(0.02, 0.0, 0)), engage_seq=7)
+    out = d.at(0.002, reindexed)
+    assert out.device.servo == Joints(0.02, 0.0, 0) and out.feedback.engage_offset is None
+    assert out.feedback.engage_seq == 7 and d.core.gate.drops == {}
+    assert d.at(0.003, cmd(10, 0.003, setpoint=Joints(0.03, 0, 0))).device.servo == Joints(0.03, 0, 0)
+
+
+def test_the_range_and_speed_checks_apply_to_the_setpoint_less_the_engage_offset():
+    d = Driver()
+    d.at(0.0, cmd(1, 0.0, setpoint=Joints(0.5, 0, 0)))  # engaged at T = 0 (the lower limit), offset 0.5
+    out = d.at(0.001, cmd(2, 0.001, setpoint=Joints(0.4, 0, 0)))  # T = -0.1 for the follower
+    assert out.device.servo is None and d.core.gate.drops == {"out_of_range": 1}
+    out = d.at(0.002, cmd(3, 0.002, setpoint=Joints(0.51, 0, 0)))
+    assert out.device.servo.T_mm == pytest.approx(0.01)
+
+
+def test_an_engage_at_the_followers_position_takes_no_offset_and_a_closed_loop_one_none_either():
+    d = engaged()
+    assert d.at(0.001, cmd(2, 0.001)).feedback.engage_offset is None
+    d = Driver()
+    closed = msgspec.structs.replace(cmd(1, 0.0, setpoint=Joints(0.3, 0, 0)), control="closed",
+                                     tip_target_cm=(1.0, 2.0, 3.0))
+    out = d.at(0.0, closed)  # no tip controller: followed open loop, by its joint setpoint, as before
+    assert d.mode == Mode.ENGAGED and out.device.servo == Joints(0.3, 0, 0) and out.feedback.engage_offset is None

@@ -94,6 +94,10 @@ class FollowerCoreMachine(RuleBasedStateMachine):
         self.last_valid: float | None = None  # receive time of the newest command the gate accepted
         self.applied: dict[str, tuple[int, int]] = {}  # session -> (newest seq, newest epoch) servoed
         self.prev_servo: MasterCommand | None = None  # the command servoed last, in this ENGAGED stretch
+        self.prev_servo_at: Joints | None = None  # ... and where it sent the device
+        # an engage starts where the device is; the engaging setpoint's distance from there is taken off
+        # the epoch's setpoints (these masters never re-index: MasterCommand.engage_seq stays 0)
+        self.engage_offset = Joints.ZERO
         self.event_seq = 0
         self.ticks = 0
 
@@ -161,7 +165,13 @@ class FollowerCoreMachine(RuleBasedStateMachine):
             return
         # A servo command only while ENGAGED after the step.
         assert mode == Mode.ENGAGED, f"servo {servo} in {mode}"
-        candidates = {_key(c): c for c in commands if c.engaged and c.setpoint == servo}
+
+        def engages(c: MasterCommand) -> bool:
+            return mode_before != Mode.ENGAGED or c.session_id != bound_before or c.engage_epoch != epoch_before
+
+        def expected(c: MasterCommand) -> Joints:  # an engage servos where the device is, then it follows
+            return measured if engages(c) else c.setpoint - self.engage_offset
+        candidates = {_key(c): c for c in commands if c.engaged and expected(c) == servo}
         if len(candidates) > 1:
             candidates = {k: c for k, c in candidates.items()
                           if c.seq == self.core.applied_seq and c.session_id == self.core.bound_session}
@@ -189,21 +199,22 @@ class FollowerCoreMachine(RuleBasedStateMachine):
             assert cmd.engage_epoch >= epoch_before, \
                 f"servoed epoch {cmd.engage_epoch} of {cmd.session_id} while the core was on epoch {epoch_before}"
 
-        # An engage lands within max_engage_jump of where the device is; a continuation moves at most the
-        # gate's step for the command spacing (speed limit × margin × max(dt, min interval)).
-        engage = (mode_before != Mode.ENGAGED or cmd.session_id != bound_before or cmd.engage_epoch != epoch_before)
-        if engage:
-            for s, m, j in zip(servo.as_tuple(), measured.as_tuple(), JUMP):
-                assert abs(s - m) <= j * (1 + REL), f"engaged at {servo}, {measured} measured"
+        # An engage servos where the device is (matched above) and its command was within max_engage_jump
+        # of there; a continuation moves at most the gate's step for the command spacing (speed limit ×
+        # margin × max(dt, min interval)).
+        if engages(cmd):
+            for s, m, j in zip(cmd.setpoint.as_tuple(), measured.as_tuple(), JUMP):
+                assert abs(s - m) <= j * (1 + REL), f"engaged on {cmd.setpoint}, {measured} measured"
+            self.engage_offset = cmd.setpoint - measured
         else:
             prev = self.prev_servo
             assert prev is not None, "a continuation without a previous setpoint in this ENGAGED stretch"
             dt = max(cmd.t_send - prev.t_send, SAFETY.min_rate_interval_s)
-            for s, p, v in zip(servo.as_tuple(), prev.setpoint.as_tuple(), VMAX):
+            for s, p, v in zip(servo.as_tuple(), self.prev_servo_at.as_tuple(), VMAX):
                 assert abs(s - p) <= SAFETY.speed_margin * v * dt * (1 + REL), \
-                    f"servo stepped {servo} from {prev.setpoint} in {dt:.4f} s"
+                    f"servo stepped {servo} from {self.prev_servo_at} in {dt:.4f} s"
         self.applied[cmd.session_id] = (cmd.seq, cmd.engage_epoch)
-        self.prev_servo = cmd
+        self.prev_servo, self.prev_servo_at = cmd, servo
 
     def check_hold_reason(self, reason: str, last_valid_before: float | None) -> None:
         """HOLD for the reason that holds: the bound token gone, the watchdog run out (since the last

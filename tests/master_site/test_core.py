@@ -317,3 +317,38 @@ def test_a_closed_loop_engage_indexes_on_the_setpoint_the_follower_tracks():
         fb = msgspec.structs.replace(d.feedback(corrected, Mode.HOLD, epoch=0), tip_setpoint=tracked)
         out = d.at(0.0, fb)
         assert d.mode == MasterMode.ENGAGING and out.command.setpoint == index, control
+
+
+def test_the_master_reindexes_once_by_the_engage_offset_the_follower_reports():
+    """The follower engaged on a later command (the first ones lost while the hand moved 0.3 mm) and
+    follows our setpoints less that offset: the mapping moves by it once, and the commands say so."""
+    d = Driver(scale=Joints(1.0, 1.0, 1.0))
+    d.engaged(Joints(5.0, 0, 0))
+    d.handle = Joints(0.3, 0.0, 0.0)
+    assert d.at(0.002, d.feedback(Joints(5.0, 0, 0))).command.setpoint == Joints(5.3, 0, 0)
+    offset = Joints(0.25, 0, 0)
+    fb = msgspec.structs.replace(d.feedback(Joints(5.05, 0, 0)), engage_seq=2, engage_offset=offset)
+    out = d.at(0.003, fb)
+    assert out.command.setpoint == Joints(5.05, 0, 0) and out.command.engage_seq == 2
+    d.handle = Joints(0.4, 0.0, 0.0)
+    out = d.at(0.004, msgspec.structs.replace(d.feedback(Joints(5.1, 0, 0)), engage_seq=2, engage_offset=offset))
+    assert out.command.setpoint.T_mm == pytest.approx(5.15) and out.command.engage_seq == 2  # once, not again
+    assert d.core.alarms == []
+
+
+def test_an_engage_offset_of_another_epoch_or_master_moves_nothing():
+    d = Driver(scale=Joints(1.0, 1.0, 1.0))
+    d.engaged()
+    for fb in (msgspec.structs.replace(d.feedback(epoch=0), engage_seq=1, engage_offset=Joints(0.5, 0, 0)),
+               msgspec.structs.replace(d.feedback(session="m0"), engage_seq=1, engage_offset=Joints(0.5, 0, 0))):
+        out = d.at(0.002, fb)
+        assert out.command.setpoint == Joints.ZERO and out.command.engage_seq == 0
+
+
+def test_a_new_epoch_starts_without_a_reindex():
+    d = Driver(scale=Joints(1.0, 1.0, 1.0))
+    d.engaged()
+    d.at(0.002, msgspec.structs.replace(d.feedback(), engage_seq=2, engage_offset=Joints(0.5, 0, 0)))
+    d.at(0.1, d.feedback(Joints(1.5, 0, 0), Mode.HOLD))
+    out = d.at(0.61, d.feedback(Joints(1.5, 0, 0), Mode.HOLD, epoch=1))
+    assert out.command.engage_epoch == 2 and out.command.engage_seq == 0 and out.command.setpoint == Joints(1.5, 0, 0)
