@@ -54,9 +54,10 @@ def bench_static(params: CatheterParams, repeats: int) -> dict:
     return out
 
 
-def bench_dynamics(params: CatheterParams, scheme: str, sim_seconds: float) -> dict:
-    """Knob-like ramp to 60 deg with gravity, then hold: step time and real-time factor at dt = 5 ms."""
-    model = CatheterDynamics(params, dt=DT, nodes=NODES, scheme=scheme)
+def bench_dynamics(params: CatheterParams, scheme: str, sim_seconds: float, solver: str | None = None) -> dict:
+    """Knob-like ramp to 60 deg with gravity, then hold: step time and real-time factor at dt = 5 ms.
+    ``solver``: the model's (None: the scheme's default, multiple shooting for euler; "single")."""
+    model = CatheterDynamics(params, dt=DT, nodes=NODES, scheme=scheme, solver=solver)
     gravity = (0.0, -9.81, 0.0)
     state = model.initial_state(RodLoads(gravity_m_s2=gravity))
     steps = int(round(sim_seconds / DT))
@@ -104,16 +105,17 @@ def main() -> int:
 
     static = bench_static(params, repeats)
     dynamic = bench_dynamics(params, "euler", sim_seconds)
+    dynamic_single = bench_dynamics(params, "euler", sim_seconds, solver="single")
     dynamic_heun = bench_dynamics(params, "heun", sim_seconds / 2)
     tip_map = bench_tip_map(200 if args.quick else 2000)
 
     print("static solve (RK4, 12 intervals, cold start):")
     for name, (ms, passes) in static.items():
         print(f"  {name:40s} {ms:7.2f} ms  ({passes} shooting passes of 7 batched columns)")
-    for label, result in (("euler (default)", dynamic), ("heun", dynamic_heun)):
+    for label, result in (("euler (default)", dynamic), ("euler, single", dynamic_single), ("heun", dynamic_heun)):
         print(
             f"dynamic step, N = {NODES} nodes, dt = {DT * 1e3:.0f} ms, {label:15s}: median {result['step_ms_median']:.2f} ms, "
-            f"p95 {result['step_ms_p95']:.2f} ms, {result['passes_mean']:.2f} passes/step, "
+            f"p95 {result['step_ms_p95']:.2f} ms, {result['passes_mean']:.2f} passes (evaluations)/step, "
             f"real-time factor {result['realtime_factor']:.2f}"
         )
     print(f"tip map query (knob model + bilinear): {tip_map['query_us']:.1f} us; "
@@ -125,6 +127,8 @@ def main() -> int:
                 "static_ms": round(static_ms, 3),
                 "dynamic_step_ms": round(dynamic["step_ms_median"], 3),
                 "realtime_factor": round(dynamic["realtime_factor"], 3),
+                "dynamic_step_ms_single_shooting": round(dynamic_single["step_ms_median"], 3),
+                "realtime_factor_single_shooting": round(dynamic_single["realtime_factor"], 3),
                 "dynamic_step_ms_heun": round(dynamic_heun["step_ms_median"], 3),
                 "realtime_factor_heun": round(dynamic_heun["realtime_factor"], 3),
                 "tip_map_query_us": round(tip_map["query_us"], 2),

@@ -13,13 +13,16 @@ jitter (p50/p99/max, overruns). ``--rod process`` and ``--rod off`` alternate, t
 each round, on the same machine in one invocation; the load average at start and end and the CPU
 pressure (PSI: share of the run in which some task waited for a CPU) are printed with them.
 
-``--alone`` (default on) also steps the same rod alone in this process (free space, then the
-snap-through under wall friction that needs substeps) for its real-time factor without the sites.
+The rod is also stepped alone in this process (free space, then the snap-through under wall
+friction), with its default solver (multiple shooting) and with single shooting side by side, for
+its real-time factor and step times without the sites (``--no-alone`` skips it, ``--alone-only``
+runs only that, each solver twice, alternating).
 
 Prints a table, then as the LAST stdout line one JSON object. Progress goes to stderr.
 
     python benchmarks/rod_worker.py                      # 2 rounds x (process, off), 12 s each: ~2 min
     python benchmarks/rod_worker.py --rounds 1 --duration 10 --rate 500
+    python benchmarks/rod_worker.py --alone-only           # the rod alone, both solvers: ~20 s
 """
 
 from __future__ import annotations
@@ -122,33 +125,52 @@ def run_once(mode: str, duration: float, rate: float, coupling: str) -> dict:
     }
 
 
-def alone(steps_free: int = 200) -> dict:
+def alone(steps_free: int = 200, solver: str | None = None) -> dict:
     """The rod stepped alone in this process: free space (its cost without contact), then the
-    snap-through under wall friction (80 steps at 20 mm/s into a wall at 0.3 mm; needs substeps)."""
+    snap-through under wall friction (80 steps at 20 mm/s into a wall at 0.3 mm; single shooting needs
+    substeps there). ``solver``: the rod model's (None: its default, multiple shooting; "single")."""
     import numpy as np
 
     from follower_site.rod_worker import ROD_DT_S, SAMPLE_FIELDS, RodStepper
     from follower_site.vessel_device import vessel_environment
 
-    stepper = RodStepper(vessel_environment(50.0, 1000.0).wall)
-    out = np.zeros(stepper.sample_size)
-    t0 = time.perf_counter()
-    for i in range(steps_free):
-        stepper.step(out, 2.0 * np.sin(i * 0.02), 0.0, 20.0 * np.sin(i * 0.01), 0.0)
-    free_s = time.perf_counter() - t0
-    snap = RodStepper(vessel_environment(0.3, 1000.0, friction=0.1).wall)
-    out = np.zeros(snap.sample_size)
-    forces, t0 = [], time.perf_counter()
-    for i in range(80):
-        T = min(5.3, 0.1 * (i + 1))
-        snap.step(out, T, 0.0, 0.0, 20.0 if T < 5.3 else 0.0)
-        forces.append(float(out[SAMPLE_FIELDS.index("base_force_axial_n")]))
-    snap_s = time.perf_counter() - t0
-    return {"free_realtime_factor": round(steps_free * ROD_DT_S / free_s, 3),
-            "free_step_ms": round(free_s / steps_free * 1e3, 2),
-            "snap_realtime_factor": round(80 * ROD_DT_S / snap_s, 3), "snap_substeps": snap.substeps,
+    def timed(stepper, inputs):
+        out, times, forces = np.zeros(stepper.sample_size), [], []
+        for args in inputs:
+            t0 = time.perf_counter()
+            stepper.step(out, *args)
+            times.append(time.perf_counter() - t0)
+            forces.append(float(out[SAMPLE_FIELDS.index("base_force_axial_n")]))
+        return np.array(times) * 1e3, forces
+
+    free_ms, _ = timed(RodStepper(vessel_environment(50.0, 1000.0).wall, solver=solver),
+                       [(2.0 * np.sin(i * 0.02), 0.0, 20.0 * np.sin(i * 0.01), 0.0) for i in range(steps_free)])
+    snap = RodStepper(vessel_environment(0.3, 1000.0, friction=0.1).wall, solver=solver)
+    pushes = [min(5.3, 0.1 * (i + 1)) for i in range(80)]
+    snap_ms, forces = timed(snap, [(T, 0.0, 0.0, 20.0 if T < 5.3 else 0.0) for T in pushes])
+    step_ms = ROD_DT_S * 1e3
+    return {"solver": snap.model.solver,
+            "free_realtime_factor": round(step_ms * free_ms.size / free_ms.sum(), 3),
+            "free_step_ms": round(float(np.mean(free_ms)), 2), "free_step_ms_median": round(float(np.median(free_ms)), 2),
+            "free_step_ms_p99": round(float(np.percentile(free_ms, 99)), 2),
+            "snap_realtime_factor": round(step_ms * snap_ms.size / snap_ms.sum(), 3),
+            "snap_step_ms_median": round(float(np.median(snap_ms)), 2),
+            "snap_step_ms_p99": round(float(np.percentile(snap_ms, 99)), 2), "snap_substeps": snap.substeps,
             "snap_failures": snap.failures, "snap_peak_force_n": round(min(forces), 3),
             "snap_final_force_n": round(forces[-1], 3)}
+
+
+def print_alone(results: list[dict]) -> None:
+    print("the rod alone in this process (200 free-space steps, then the 80-step snap-through; ms a 5 ms step):")
+    header = (f"{'solver':8} | {'free RTF':>8} {'median':>6} {'p99':>6} | {'snap RTF':>8} {'median':>6} {'p99':>7} | "
+              f"{'substeps':>8} {'failures':>8} | force stuck -> after")
+    print(header)
+    print("-" * len(header))
+    for r in results:
+        print(f"{r['solver']:8} | {r['free_realtime_factor']:8.2f} {r['free_step_ms_median']:6.2f} "
+              f"{r['free_step_ms_p99']:6.2f} | {r['snap_realtime_factor']:8.2f} {r['snap_step_ms_median']:6.2f} "
+              f"{r['snap_step_ms_p99']:7.2f} | {r['snap_substeps']:8} {r['snap_failures']:8} | "
+              f"{r['snap_peak_force_n']:.2f} N -> {r['snap_final_force_n']:.2f} N")
 
 
 def _median(runs: list[dict], key: str, site: str | None = None):
@@ -168,7 +190,17 @@ def main() -> int:
     parser.add_argument("--rate", type=float, default=1000.0, help="both loops' rate, Hz (default 1000)")
     parser.add_argument("--coupling", default="tdpa", help="direct, wave or tdpa (default tdpa)")
     parser.add_argument("--no-alone", action="store_true", help="skip the rod stepped alone")
+    parser.add_argument("--alone-only", action="store_true",
+                        help="only the rod stepped alone, with each solver (multiple shooting, single shooting) in turn")
     args = parser.parse_args()
+    if args.alone_only:
+        machine = {"cpus": os.cpu_count(), "loadavg_at_start": [round(v, 2) for v in os.getloadavg()]}
+        results = [alone(solver=solver) for solver in ("multiple", "single", "multiple", "single")]
+        machine["loadavg_at_end"] = [round(v, 2) for v in os.getloadavg()]
+        print(f"{machine['cpus']} CPUs, load average at start {machine['loadavg_at_start']}, at end {machine['loadavg_at_end']}")
+        print_alone(results)
+        print(json.dumps({"machine": machine, "alone": results}))
+        return 0
     if args.duration < 9:
         raise SystemExit("--duration: at least 9 s (the scripted hand pushes at 4.5 to 6 s)")
     machine = {"cpus": os.cpu_count(), "loadavg_at_start": [round(v, 2) for v in os.getloadavg()]}
@@ -178,7 +210,7 @@ def main() -> int:
         for mode in MODES[k % 2:] + MODES[:k % 2]:
             print(f"round {k + 1}/{args.rounds} --rod {mode} ...", file=sys.stderr, flush=True)
             runs[mode].append(run_once(mode, args.duration, args.rate, args.coupling))
-    solo = None if args.no_alone else alone()
+    solo = None if args.no_alone else [alone(solver=solver) for solver in ("multiple", "single")]
     machine["loadavg_at_end"] = [round(v, 2) for v in os.getloadavg()]
     elapsed = time.monotonic() - started
 
@@ -207,10 +239,7 @@ def main() -> int:
                                   f"{_f(v['follower_p99_us'], 0)} µs, rod RTF {_f(v['rod_realtime_factor'])}"
                                   for m, v in medians.items()))
     if solo is not None:
-        print(f"alone (this process): free space {solo['free_realtime_factor']:.2f}x real time "
-              f"({solo['free_step_ms']:.1f} ms a 5 ms step); snap-through {solo['snap_realtime_factor']:.2f}x, "
-              f"{solo['snap_substeps']} substepped steps, {solo['snap_failures']} failures, force "
-              f"{solo['snap_peak_force_n']:.2f} N stuck -> {solo['snap_final_force_n']:.2f} N after")
+        print_alone(solo)
     print(f"(took {elapsed:.0f} s)")
     print(json.dumps({"machine": machine, "args": vars(args), "medians": medians, "alone": solo, "runs": runs,
                       "elapsed_s": round(elapsed, 1)}))

@@ -159,42 +159,12 @@ def step_rod_in_vessel(model, state, loads, wall: VesselWall, wall_z_m: float, w
     ``wall_velocity_m_s``: the wall's velocity relative to the base (minus the shaft's).
 
     Returns (new state, wall force on the tip (3,) N in the base frame)."""
-    from sim.catheter.dynamics import MAX_DYNAMIC_ITERATIONS, RodDynamicState, integrate_dynamic
-    from sim.catheter.rod import newton_shoot, shooting_batch
-
-    offsets, constants = model._offsets(loads, state.history, static=False)
-    target = np.concatenate([loads.tip_force_n, loads.tip_moment_nm])
-    scales = model._scales
-    length, intervals, scheme = model.params.length_m, model.intervals, model.scheme
 
     def wall_force(tip):  # tip (k, 3, 8): [p, R, n, m, q, w]
         velocity = np.einsum("kij,kj->ki", tip[:, :, 1:4], tip[:, :, 6])  # body -> base frame
         return wall.tip_force_rod(tip[:, :, 0], velocity, wall_z_m, wall_velocity_m_s)
 
-    def residual_batch(x):
-        y0 = np.concatenate([shooting_batch(x, scales), np.zeros((7, 3, 2))], axis=2)
-        nodes, aux = integrate_dynamic(y0, length, intervals, scheme, offsets, state.history, constants)
-        tip = nodes[-1]
-        wanted = np.tile(target, (7, 1))
-        wanted[:, 0:3] += wall_force(tip)
-        residual = (np.concatenate([tip[:, :, 4], tip[:, :, 5]], axis=1) - wanted) / scales
-        return residual, (nodes, aux)
-
-    def correct(payload, weights):
-        nodes, aux = payload
-        nodes0 = nodes[:, 0] + np.tensordot(nodes[:, 1:] - nodes[:, :1], weights, axes=([1], [0]))
-        aux0 = aux[:, :, 0] + np.tensordot(aux[:, :, 1:] - aux[:, :, :1], weights, axes=([2], [0]))
-        return nodes0[:, None], aux0[:, :, None]
-
-    guesses = [2.0 * state.base_wrench - state.previous_base_wrench, state.base_wrench]
-    x, (nodes, aux), iterations, _ = newton_shoot(residual_batch, guesses, scales, model.tolerance,
-                                                  MAX_DYNAMIC_ITERATIONS, correct, model.linearize_below)
-    aux_now = aux[:, :, 0]
-    rates_now = model.c0 * aux_now + state.history
-    history_next = model.c1 * aux_now + model.c2 * state.aux + model.d1 * rates_now
-    new = RodDynamicState(time_s=state.time_s + model.dt, dt=model.dt, alpha=model.alpha, scheme=model.scheme,
-                          nodes=nodes[:, 0].copy(), aux=aux_now.copy(), history=history_next, base_wrench=x,
-                          previous_base_wrench=state.base_wrench, iterations=iterations)
+    new = model.step(state, loads, tip_force=wall_force)
     return new, wall_force(new.nodes[-1][None])[0]
 
 

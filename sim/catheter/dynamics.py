@@ -26,10 +26,18 @@ so the static solution of the same scheme is an exact fixed point of the time st
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from sim.catheter.multiple_shooting import (
+    JacobianCache,
+    MultipleShootingError,
+    MultipleShootingStep,
+    column_scales,
+    euler_transition,
+    predicted_nodes,
+)
 from sim.catheter.params import CatheterParameterError, CatheterParams, RodLoads
 from sim.catheter.rod import (
     E3,
@@ -46,10 +54,16 @@ DEFAULT_NODES = 40
 DEFAULT_DYNAMIC_SCHEME = "euler"
 DEFAULT_ALPHA = -0.2
 MAX_DYNAMIC_ITERATIONS = 30
+# single shooting as the fallback of multiple shooting: a step neither takes in this many passes is a
+# snap (the tip breaking loose from the wall's friction) that the caller retries in substeps
+FALLBACK_ITERATIONS = 12
 # below this scaled tip residual the last Newton step is applied by linearization: tip positions
 # stay within ~0.2 um of fully converged Newton (tests/sim/test_dynamics.py), about 1.2 passes a step
 DYNAMIC_LINEARIZE_BELOW = 1e-2
 STAGES = {"euler": 1, "heun": 2, "rk4": 4}
+# "multiple": multiple shooting (sim.catheter.multiple_shooting; euler only), falling back to "single"
+# shooting (Newton on the base wrench, sim.catheter.rod.newton_shoot) when it does not converge
+SOLVERS = ("multiple", "single")
 
 # feat (k, 3, 5) = [v, u, q, w, R^T n] flattened row-major (k, 15) -> (k, 99):
 #   [0:27]  H (3, 9) = [hat(w) | hat(u) | -hat(v)]
@@ -192,6 +206,15 @@ def dynamic_rhs(y: np.ndarray, point_constant: np.ndarray, c: DynamicConstants):
     return dy, big[:, 105:111].reshape(k, 3, 2)
 
 
+def dynamic_strains(y: np.ndarray, point_constant: np.ndarray, c: DynamicConstants) -> np.ndarray:
+    """The strains (k, 3, 2) = [v, u] of :func:`dynamic_rhs` alone (without d y / d s)."""
+    k = y.shape[0]
+    body_wrench = y[:, :, 1:4].transpose(0, 2, 1) @ y[:, :, 4:6]
+    big = (body_wrench.reshape(k, 6) @ c.map_wrench[:, 105:111] + y[:, :, 6:8].reshape(k, 6) @ c.map_velocity[:, 105:111]
+           + point_constant[..., 105:111])
+    return big.reshape(k, 3, 2)
+
+
 def integrate_dynamic(y0, length, intervals, scheme, offsets, histories, c):
     """Integrate one time step's arc-length ODE. offsets (n, S, 3, 2), histories (n, S, 3, 4).
 
@@ -246,6 +269,9 @@ class RodDynamicState:
     base_wrench: np.ndarray
     previous_base_wrench: np.ndarray
     iterations: int = 0
+    # the nodes one and two steps before (the multiple-shooting predictor's); None: at rest
+    previous_nodes: np.ndarray | None = field(default=None, compare=False, repr=False)
+    earlier_nodes: np.ndarray | None = field(default=None, compare=False, repr=False)
 
     @property
     def intervals(self) -> int:
@@ -267,7 +293,8 @@ class RodDynamicState:
 class CatheterDynamics:
     """BDF-alpha time stepping of the rod: ``state = model.step(state, loads)``.
 
-    Pure: the model holds only constants; states go in and come out. ``intervals``
+    Pure: the model holds only constants (and the multiple-shooting Jacobian it reuses, which
+    changes how fast a step converges, not its result); states go in and come out. ``intervals``
     arc-length steps (``intervals + 1`` nodes), time step ``dt`` (s).
     """
 
@@ -280,8 +307,13 @@ class CatheterDynamics:
         alpha: float = DEFAULT_ALPHA,
         tolerance: float = NEWTON_TOLERANCE * 100,
         linearize_below: float = DYNAMIC_LINEARIZE_BELOW,
+        solver: str | None = None,
     ):
         _check_scheme(scheme)
+        solver = solver or ("multiple" if scheme == "euler" else "single")
+        if solver not in SOLVERS or (solver == "multiple" and scheme != "euler"):
+            raise CatheterParameterError(f"solver: expected 'single', or 'multiple' with the euler scheme, got {solver!r}")
+        self.solver = solver
         if not isinstance(nodes, (int, np.integer)) or nodes < 2:
             raise CatheterParameterError(f"nodes: must be an integer >= 2, got {nodes!r}")
         self.params = params
@@ -299,6 +331,11 @@ class CatheterDynamics:
         self._static_constants = self._make_constants(0.0, 1.0 / self._k)
         ei_over_l = params.bending_stiffness_nm2 / params.length_m
         self._scales = np.array([ei_over_l / params.length_m] * 3 + [ei_over_l] * 3)
+        self._column_scales = column_scales(params.length_m, ei_over_l / params.length_m, ei_over_l, self.c0)
+        # the multiple-shooting Jacobian, reused across steps: it changes how fast a step converges,
+        # not what it converges to
+        self._jacobian_cache = JacobianCache()
+        self._last_load_constants = None
 
     def _make_constants(self, c0: float, compliance: np.ndarray) -> DynamicConstants:
         params = self.params
@@ -344,17 +381,26 @@ class CatheterDynamics:
 
     # ---- stepping --------------------------------------------------------------------
     def _offsets(self, loads: RodLoads, history: np.ndarray, static: bool) -> tuple[np.ndarray, DynamicConstants]:
+        static_part, constants = self._load_constants(loads, static)
+        if static:
+            offsets = np.broadcast_to(static_part * constants.compliance, history.shape[:2] + (3, 2))
+        else:
+            offsets = (static_part - self._b * history[..., 0:2]) * constants.compliance
+        return offsets, constants
+
+    def _load_constants(self, loads: RodLoads, static: bool) -> tuple[np.ndarray, DynamicConstants]:
+        """The strain offsets' static part (3, 2) and the constants with the loads' weight, kept for the
+        last loads (a held knob and roll give the same ones every step)."""
+        key = (static, tuple(np.asarray(loads.tendon_tension_n, dtype=float)), tuple(np.asarray(loads.gravity_m_s2, dtype=float)))
+        if self._last_load_constants is not None and self._last_load_constants[0] == key:
+            return self._last_load_constants[1]
         params = self.params
         tendon_force, tendon_moment = tendon_body_load(params, loads.tendon_tension_n)
         static_part = np.stack([self._k[:, 0] * E3 - tendon_force, -tendon_moment], axis=1)  # (3, 2)
-        if static:
-            constants = self._static_constants
-            offsets = np.broadcast_to(static_part * constants.compliance, history.shape[:2] + (3, 2))
-        else:
-            constants = self._constants
-            offsets = (static_part - self._b * history[..., 0:2]) * constants.compliance
+        constants = self._static_constants if static else self._constants
         constants = replace(constants, weight_per_length=params.mass_per_length_kg_m * np.asarray(loads.gravity_m_s2))
-        return offsets, constants
+        self._last_load_constants = key, (static_part, constants)
+        return static_part, constants
 
     def _integrate(self, base_wrench, loads, history, static=False):
         offsets, constants = self._offsets(loads, history, static)
@@ -362,20 +408,80 @@ class CatheterDynamics:
         y0 = np.concatenate([y0, np.zeros((1, 3, 2))], axis=2)
         return integrate_dynamic(y0, self.params.length_m, self.intervals, self.scheme, offsets, history, constants)
 
-    def step(self, state: RodDynamicState, loads: RodLoads) -> RodDynamicState:
-        """Advance ``state`` by dt under ``loads`` (held at the new time). Returns the new state."""
+    def step(self, state: RodDynamicState, loads: RodLoads, tip_force=None) -> RodDynamicState:
+        """Advance ``state`` by dt under ``loads`` (held at the new time). Returns the new state.
+
+        ``tip_force``: an extra tip force solved implicitly with the step, ``tip_force(tips (k, 3, 8))
+        -> (k, 3)`` N in the base frame from the tip states [p, R, n, m, q, w] (a wall in contact).
+        ``solver`` "multiple" (the euler scheme's default) solves it by multiple shooting
+        (:mod:`sim.catheter.multiple_shooting`) with single shooting as its fallback; "single" by
+        single shooting alone.
+        Raises RuntimeError when neither converges."""
         offsets, constants = self._offsets(loads, state.history, static=False)
         target = np.concatenate([loads.tip_force_n, loads.tip_moment_nm])
+        if self.solver == "multiple":
+            try:
+                nodes, aux, x, iterations = self._solve_nodes(state, offsets, constants, target, tip_force)
+            except MultipleShootingError:
+                nodes, aux, x, iterations = self._shoot(state, offsets, constants, target, tip_force,
+                                                        FALLBACK_ITERATIONS)
+        else:
+            nodes, aux, x, iterations = self._shoot(state, offsets, constants, target, tip_force)
+        rates_now = self.c0 * aux + state.history
+        history_next = self.c1 * aux + self.c2 * state.aux + self.d1 * rates_now
+        return RodDynamicState(
+            time_s=state.time_s + self.dt,
+            dt=self.dt,
+            alpha=self.alpha,
+            scheme=self.scheme,
+            nodes=nodes,
+            aux=aux,
+            history=history_next,
+            base_wrench=x,
+            previous_base_wrench=state.base_wrench,
+            iterations=iterations,
+            previous_nodes=state.nodes,
+            earlier_nodes=state.previous_nodes,
+        )
+
+    def _tip_residual(self, target: np.ndarray, tip_force):
+        """Scaled tip residual (k, 6) of tip states (k, 3, 8): [n, m] - target - [tip_force, 0]."""
+        scales = self._scales
+
+        def residual(tip: np.ndarray) -> np.ndarray:
+            wanted = np.broadcast_to(target, (tip.shape[0], 6))
+            if tip_force is not None:
+                wanted = wanted.copy()
+                wanted[:, 0:3] += tip_force(tip)
+            return (np.concatenate([tip[:, :, 4], tip[:, :, 5]], axis=1) - wanted) / scales
+
+        return residual
+
+    def _solve_nodes(self, state, offsets, constants, target, tip_force):
+        """Multiple shooting of the "euler" scheme from the extrapolated nodes. Returns (nodes, aux, base
+        wrench, iterations); raises MultipleShootingError."""
+        point = point_constants(offsets, state.history, constants)[:, 0]
+        h = self.params.length_m / self.intervals
+        solver = MultipleShootingStep(euler_transition(constants, h), self._tip_residual(target, tip_force),
+                                      point, self._column_scales, self.tolerance,
+                                      strains=lambda rows, pcs: dynamic_strains(rows, pcs, constants))
+        guess = predicted_nodes(state.nodes, state.previous_nodes, state.earlier_nodes)
+        nodes, strains, iterations = solver.solve(guess, self._jacobian_cache)
+        aux = np.concatenate([strains, nodes[:-1, :, 6:8]], axis=2)[:, None]
+        x = np.concatenate([nodes[0, :, 4], nodes[0, :, 5]])
+        return nodes, aux, x, solver.evaluations
+
+    def _shoot(self, state, offsets, constants, target, tip_force, max_iterations=MAX_DYNAMIC_ITERATIONS):
+        """Single shooting (Newton on the base wrench). Returns (nodes, aux, base wrench, passes)."""
         scales = self._scales
         length, intervals, scheme = self.params.length_m, self.intervals, self.scheme
+        tip_residual = self._tip_residual(target, tip_force)
 
         def residual_batch(x):
             y0 = shooting_batch(x, scales)
             y0 = np.concatenate([y0, np.zeros((7, 3, 2))], axis=2)
             nodes, aux = integrate_dynamic(y0, length, intervals, scheme, offsets, state.history, constants)
-            tip = nodes[-1]
-            residual = (np.concatenate([tip[:, :, 4], tip[:, :, 5]], axis=1) - target) / scales
-            return residual, (nodes, aux)
+            return tip_residual(nodes[-1]), (nodes, aux)
 
         # linear extrapolation of the base wrench is a good predictor for smooth motion
         def correct(payload, weights):
@@ -386,23 +492,9 @@ class CatheterDynamics:
 
         guesses = [2.0 * state.base_wrench - state.previous_base_wrench, state.base_wrench]
         x, (nodes, aux), iterations, _ = newton_shoot(
-            residual_batch, guesses, scales, self.tolerance, MAX_DYNAMIC_ITERATIONS, correct, self.linearize_below
+            residual_batch, guesses, scales, self.tolerance, max_iterations, correct, self.linearize_below
         )
-        aux_now = aux[:, :, 0]
-        rates_now = self.c0 * aux_now + state.history
-        history_next = self.c1 * aux_now + self.c2 * state.aux + self.d1 * rates_now
-        return RodDynamicState(
-            time_s=state.time_s + self.dt,
-            dt=self.dt,
-            alpha=self.alpha,
-            scheme=self.scheme,
-            nodes=nodes[:, 0].copy(),
-            aux=aux_now.copy(),
-            history=history_next,
-            base_wrench=x,
-            previous_base_wrench=state.base_wrench,
-            iterations=iterations,
-        )
+        return nodes[:, 0].copy(), aux[:, :, 0].copy(), x, iterations
 
     # ---- diagnostics -----------------------------------------------------------------
     def energy(self, state: RodDynamicState, loads: RodLoads | None = None) -> float:

@@ -168,22 +168,37 @@ def test_rod_load_estimate_follows_the_shaft_between_samples():
     assert est.loads(0.06, 0.0)[0] == 0.0  # drawn 1.4 mm back, off the wall: no pull
 
 
-def test_a_step_the_shooting_cannot_take_at_dt_under_wall_friction_converges_in_substeps():
-    """With wall friction the tip sticks against the wall (about 1.6 N) and slips in bursts faster
-    than one 5 ms step: the shooting does not converge at dt there, but does in substeps, and the
-    rod goes on at dt afterwards. (Pushing on, it snaps through to the buckling load: the benchmark
-    benchmarks/rod_worker.py --snap runs that, 80 steps.)"""
+def _push_into_friction(solver):
     from follower_site.rod_worker import RodStepper
 
-    stepper = RodStepper(vessel_environment(0.3, 1000.0, friction=0.1).wall)
+    stepper = RodStepper(vessel_environment(0.3, 1000.0, friction=0.1).wall, solver=solver)
     out = np.zeros(stepper.sample_size)
     forces = []
     for i in range(22):
         stepper.step(out, 0.1 * (i + 1), 0.0, 0.0, 20.0)  # 20 mm/s into the wall at 0.3 mm
         forces.append(out[SAMPLE_FIELDS.index("base_force_axial_n")])
+    return stepper, out, np.array(forces)
+
+
+def test_a_step_the_shooting_cannot_take_at_dt_under_wall_friction_converges_in_substeps():
+    """With wall friction the tip sticks against the wall (about 1.6 N) and slips in bursts faster
+    than one 5 ms step: single shooting does not converge at dt there, but does in substeps, and the
+    rod goes on at dt afterwards. (Pushing on, it snaps through to the buckling load: the benchmark
+    benchmarks/rod_worker.py runs that, 80 steps.)"""
+    stepper, out, forces = _push_into_friction("single")
     assert stepper.substeps >= 1 and stepper.failures == 0
     assert out[SAMPLE_FIELDS.index("substeps")] == stepper.substeps
-    assert -2.0 < min(forces) < -1.2  # stuck on the wall's friction, not penetrating
+    assert -2.0 < forces.min() < -1.2  # stuck on the wall's friction, not penetrating
+    assert np.all(np.isfinite(out))
+
+
+def test_multiple_shooting_takes_the_stuck_tip_at_dt():
+    """The default solver (multiple shooting, every node an unknown) converges at dt where single
+    shooting needed substeps, to the same stuck force within the substeps' time-discretization error."""
+    stepper, out, forces = _push_into_friction(None)
+    assert stepper.substeps == 0 and stepper.failures == 0
+    _single, _out, single_forces = _push_into_friction("single")
+    assert np.abs(forces - single_forces).max() < 0.02  # N, of about 1.7 N
     assert np.all(np.isfinite(out))
 
 
@@ -238,3 +253,20 @@ def test_a_shaft_play_with_the_vessel_is_a_one_line_error():
         check_rigid_shaft("0", "14")
     with pytest.raises(UserError, match="--shaft-play-t"):
         check_rigid_shaft("lots", None)
+
+
+def test_the_stepper_reports_the_tip_pose_of_the_kinematics():
+    """The stepper keeps the frame's base rotation for the last roll; its pose is pose_from_rod's."""
+    from follower_site.rod_worker import RodStepper
+    from sim.catheter.kinematics import pose_from_rod
+
+    stepper = RodStepper(vessel_environment(50.0, 1000.0).wall)
+    out = np.zeros(stepper.sample_size)
+    for T, R, angle in ((1.0, 30.0, 10.0), (1.5, 30.0, 12.0), (2.0, -70.0, 12.0)):
+        stepper.step(out, T, R, angle, 0.0)
+        pose = pose_from_rod(stepper.kinematics.frame, T, R, stepper._state.tip_position, stepper._state.tip_rotation)
+        i = SAMPLE_FIELDS.index
+        np.testing.assert_allclose(out[i("tip_x_cm"):i("tip_z_cm") + 1], pose.position_cm, atol=1e-12)
+        np.testing.assert_allclose(out[i("dir_x"):i("dir_z") + 1], pose.direction, atol=1e-12)
+        gravity = stepper.kinematics.frame.gravity_in_rod_frame(R)
+        np.testing.assert_allclose(stepper._loads(R, angle).gravity_m_s2, gravity, atol=1e-12)

@@ -115,6 +115,8 @@ def test_converges_in_node_count():
         ({"alpha": 0.3}, "alpha"),
         ({"nodes": 1}, "nodes"),
         ({"scheme": "implicit"}, "scheme"),
+        ({"solver": "collocation"}, "solver"),
+        ({"solver": "multiple", "scheme": "heun"}, "solver"),
     ],
 )
 def test_invalid_settings_raise_clear_errors(kwargs, message):
@@ -122,20 +124,48 @@ def test_invalid_settings_raise_clear_errors(kwargs, message):
         CatheterDynamics(PARAMS, **kwargs)
 
 
+def _bend_and_shake(model, steps=60):
+    """Tip positions (steps, 3) and the mean solver passes of a tendon ramp with a swaying tip force."""
+    state = model.initial_state(RodLoads(gravity_m_s2=(0, -9.81, 0)))
+    tips, passes = [], []
+    for i in range(1, steps + 1):
+        tension = PARAMS.tension_for_tip_angle(np.radians(60.0) * min(i / 40, 1.0))
+        loads = RodLoads(tendon_tension_n=tension, tip_force_n=(0, 0.01 * np.sin(0.2 * i), 0), gravity_m_s2=(0, -9.81, 0))
+        state = model.step(state, loads)
+        tips.append(state.tip_position)
+        passes.append(state.iterations)
+    return np.array(tips), np.mean(passes)
+
+
 def test_linearized_last_newton_step_matches_full_newton():
     def run(linearize_below):
-        model = CatheterDynamics(PARAMS, dt=0.005, nodes=10, linearize_below=linearize_below)
-        state = model.initial_state(RodLoads(gravity_m_s2=(0, -9.81, 0)))
-        tips, passes = [], []
-        for i in range(1, 61):
-            tension = PARAMS.tension_for_tip_angle(np.radians(60.0) * min(i / 40, 1.0))
-            loads = RodLoads(tendon_tension_n=tension, tip_force_n=(0, 0.01 * np.sin(0.2 * i), 0), gravity_m_s2=(0, -9.81, 0))
-            state = model.step(state, loads)
-            tips.append(state.tip_position)
-            passes.append(state.iterations)
-        return np.array(tips), np.mean(passes)
+        return _bend_and_shake(CatheterDynamics(PARAMS, dt=0.005, nodes=10, linearize_below=linearize_below,
+                                                solver="single"))
 
     exact, exact_passes = run(0.0)
     fast, fast_passes = run(CatheterDynamics(PARAMS).linearize_below)
     assert np.abs(fast - exact).max() < 5e-6 * PARAMS.length_m  # 0.4 um, vs ~40 um discretization error
     assert fast_passes < exact_passes
+
+
+@pytest.mark.parametrize("nodes", [10, 20])
+def test_multiple_shooting_gives_the_fully_converged_single_shooting_solution(nodes):
+    exact, _ = _bend_and_shake(CatheterDynamics(PARAMS, dt=0.005, nodes=nodes, linearize_below=0.0, solver="single"))
+    model = CatheterDynamics(PARAMS, dt=0.005, nodes=nodes)
+    assert model.solver == "multiple"
+    tips, evaluations = _bend_and_shake(model)
+    # 1.6 nm (it is within 0.3 nm); the linearized single shooting is within about 0.1 um
+    assert np.abs(tips - exact).max() < 2e-8 * PARAMS.length_m
+    # the Jacobian blocks are reused across steps (this ramp changes the loads fast: about 5 evaluations
+    # of the nodes a step, one refresh in three steps)
+    assert evaluations < 6.0
+    assert model._jacobian_cache.refreshes < 30
+
+
+def test_multiple_shooting_falls_back_to_single_shooting_when_it_does_not_converge(monkeypatch):
+    import sim.catheter.multiple_shooting as multiple_shooting
+
+    exact, _ = _bend_and_shake(CatheterDynamics(PARAMS, dt=0.005, nodes=10, solver="single"), steps=10)
+    monkeypatch.setattr(multiple_shooting, "MAX_ITERATIONS", 0)
+    tips, _ = _bend_and_shake(CatheterDynamics(PARAMS, dt=0.005, nodes=10), steps=10)
+    np.testing.assert_array_equal(tips, exact)
