@@ -4,7 +4,9 @@ Progress (messages, rate, size, bytes fsynced, gaps) goes to stderr once a secon
 SIGINT/SIGTERM or ``--duration`` finish the file cleanly (summary and footer, then fsync).
 A SIGKILL loses at most the last ``--flush-interval`` (0.5 s) and leaves a file ``telecath
 replay`` reads; an OS crash or power loss at most the last ``--fsync-interval`` (1 s)
-rounded up to whole flush intervals (docs/recording.md, "Crash safety").
+rounded up to whole flush intervals (docs/recording.md, "Crash safety"). Every
+``--split-minutes`` (10) the file is finished and the recording goes on in the next part,
+``FILE.part0002.mcap``, ... (bounded memory; ``telecath replay FILE.mcap`` reads the whole set).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import signal
 import sys
 import threading
@@ -21,6 +24,7 @@ from telecath.core.errors import UserError
 from telecath.core.units import parse_duration
 
 FSYNC_NEVER = "never"
+DEFAULT_SPLIT_MINUTES = "10"
 from transport.flags import add_session_argument, session_from_args
 from transport.session import add_transport_arguments, open_session, transport_from_args
 
@@ -42,6 +46,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gap-threshold", default="0.5s", metavar="DURATION",
                         help="mark a silence of the command/feedback streams longer than this as a gap in the "
                              "file (0: no silence markers; default 0.5s)")
+    parser.add_argument("--split-minutes", default=DEFAULT_SPLIT_MINUTES, metavar="MINUTES",
+                        help="finish the file and go on in the next part (FILE.part0002.mcap, ...) this often, "
+                             "which bounds the recorder's memory; each part is a complete MCAP file and telecath "
+                             "replay FILE.mcap reads them all (0: one file, memory grows ~10 MB per half hour; "
+                             f"default {DEFAULT_SPLIT_MINUTES})")
     parser.add_argument("--status-interval", default="1s", metavar="DURATION",
                         help="record the sites' status snapshots this often (0: never; default 1s)")
     parser.add_argument("--compression", default="zstd", choices=("zstd", "lz4", "none"),
@@ -59,6 +68,7 @@ def run(args: argparse.Namespace) -> int:
     if flush_interval <= 0:
         raise UserError(f"--flush-interval: must be > 0, got {args.flush_interval!r}")
     fsync_interval = parse_fsync_interval(args.fsync_interval)
+    split_interval = parse_split_minutes(args.split_minutes, flush_interval)
     gap_threshold = parse_duration(args.gap_threshold, "--gap-threshold")
     status_interval = parse_duration(args.status_interval, "--status-interval")
     if not args.out.endswith(".mcap"):
@@ -69,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
         recorder = SessionRecorder(z, session, args.out, flush_interval_s=flush_interval,
                                    status_interval_s=status_interval, compression=args.compression,
                                    overwrite=args.force, fsync_interval_s=fsync_interval,
-                                   gap_threshold_s=gap_threshold)
+                                   gap_threshold_s=gap_threshold, split_interval_s=split_interval)
         with stop_on_signals() as stop:
             recorder.start()
             started = time.monotonic()
@@ -88,7 +98,8 @@ def run(args: argparse.Namespace) -> int:
     if recorder.error is not None:
         raise UserError(f"{args.out}: writing failed: {recorder.error}")
     print(f"recorded {stats['messages']} messages on {stats['channels']} channels in {elapsed:.1f} s "
-          f"to {args.out} ({stats['bytes'] / 1e6:.2f} MB, {stats['dropped']} dropped, {stats['gaps']} gaps)",
+          f"to {args.out} ({stats['bytes'] / 1e6:.2f} MB in {len(stats['parts'])} part(s), {stats['dropped']} "
+          f"dropped, {stats['gaps']} gaps)",
           file=sys.stderr)
     if args.json:
         print(json.dumps({**stats, "duration_s": round(elapsed, 3), "session": session}))
@@ -104,6 +115,21 @@ def parse_fsync_interval(text: str) -> float | None:
     except UserError:
         raise UserError(f"--fsync-interval: expected a duration like 1s or 200ms, 0 (after every flush) or "
                         f"{FSYNC_NEVER}, got {text!r}") from None
+
+
+def parse_split_minutes(text: str, flush_interval_s: float) -> float | None:
+    """Seconds between parts from ``--split-minutes`` (minutes, fractions allowed), or None for 0 (one file)."""
+    try:
+        minutes = float(str(text).strip())
+    except ValueError:
+        minutes = math.nan
+    if not math.isfinite(minutes) or minutes < 0:
+        raise UserError(f"--split-minutes: expected a number of minutes >= 0 (0: one file), got {text!r}")
+    if minutes == 0:
+        return None
+    if minutes * 60.0 < flush_interval_s:
+        raise UserError(f"--split-minutes: {text!r} is shorter than --flush-interval ({flush_interval_s:g} s)")
+    return minutes * 60.0
 
 
 def require_endpoint(transport, what: str):
@@ -143,6 +169,6 @@ def _watch(recorder, stop: threading.Event, started: float, duration: float | No
         last_count, last_t = count, now
         synced = "not fsynced" if recorder.fsync_interval_s is None else f"{recorder.synced_bytes} B synced"
         line = (f"{now - started:6.1f} s  {count} messages  {rate:7.0f} msg/s  {len(recorder.counts)} channels  "
-                f"{recorder.bytes_written / 1e6:.2f} MB  {synced}  {len(recorder.gaps)} gaps  "
+                f"{recorder.bytes_written / 1e6:.2f} MB  {synced}  {recorder.gap_count} gaps  "
                 f"{recorder.dropped} dropped")
         print(f"\r{line}" if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)

@@ -29,18 +29,34 @@ control streams (``command``/``feedback``) resume after more than ``gap_threshol
 silence (``reason: "silence"``), and when a site's liveliness token reappears after it had
 disappeared (``reason: "liveliness"``). :func:`summarize` lists them under ``gaps``.
 
+Split files (bounded memory): the ``mcap`` Writer keeps every chunk's index in memory for the
+summary it writes at the end (about 3 KB per chunk of ~30 channels: 10 MB per half hour at a
+0.5 s flush), so every ``split_interval_s`` (default 10 min) the writer thread finishes the
+file at a flush boundary (summary, footer, fsync) and goes on in the next one: ``run.mcap``,
+``run.part0002.mcap``, ``run.part0003.mcap``... Every part is a complete MCAP file with its own
+summary, and the recording metadata (same ``recording_id``, its ``part`` number). Readers here
+(:func:`read_recording` and all built on it) read the whole set when given its first file or
+its directory.
+
+Backlog: at most ``max_backlog_bytes`` (default 4 MB: about 3.5 s of a 1 kHz session) of
+received samples wait for the writer thread; further ones are dropped, counted
+(``dropped``) and marked in the file by a gap marker with ``reason: "dropped"``.
+
 Times: ``log_time`` is the recorder's receive time, ``publish_time`` the sample's Zenoh
 timestamp when it carries one (else the receive time); both ns since the UNIX epoch.
 """
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import datetime as dt
 import json
 import math
 import os
 import threading
 import time
+import uuid
 from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -75,8 +91,15 @@ GAP_STREAMS = ("command", "feedback")  # the control streams whose silence is a 
 RECORDER_SITE = "@recorder"  # the "site" chunk of the recorder's own topics (never a Zenoh key)
 GAP_REASON_SILENCE = "silence"  # nothing on the control streams for longer than the threshold
 GAP_REASON_LIVELINESS = "liveliness"  # a site's liveliness token went and came back
+GAP_REASON_DROPPED = "dropped"  # the recorder's own backlog was full: it dropped samples it had received
 _PUT = zenoh.SampleKind.PUT
-MAX_BACKLOG = 500_000  # pending samples (about 4 min at the 2.25 kHz of a 1 kHz session)
+DEFAULT_SPLIT_INTERVAL_S = 600.0  # a new part every 10 min: ~1200 chunk indexes in memory at most
+DEFAULT_MAX_BACKLOG_BYTES = 4_000_000  # about 3.5 s of the 2.25 kHz of a 1 kHz session
+# What one pending sample costs beside its payload (the tuple, its key and encoding strings, two
+# ints, the deque slot; measured with tracemalloc: ~340 B on CPython 3.11).
+BACKLOG_ITEM_OVERHEAD_BYTES = 360
+TRIM_AFTER_BACKLOG_BYTES = 1_000_000  # give freed heap back to the OS after a backlog this large drained
+PART_SUFFIX = ".part"  # run.mcap, run.part0002.mcap, run.part0003.mcap, ...
 
 _LIVELINESS_SCHEMA = {
     "title": "telecath.Liveliness",
@@ -88,11 +111,11 @@ _LIVELINESS_SCHEMA = {
 _GAP_SCHEMA = {
     "title": "telecath.RecorderGap",
     "description": "The recorder heard nothing of the session (reason silence: no command/feedback sample; "
-                   "reason liveliness: a site's token was gone) from start_ns to end_ns (ns since the UNIX epoch, "
-                   "recorder receive times).",
+                   "reason liveliness: a site's token was gone; reason dropped: it dropped what it received, its "
+                   "backlog full) from start_ns to end_ns (ns since the UNIX epoch, recorder receive times).",
     "type": "object",
     "properties": {
-        "reason": {"type": "string", "enum": [GAP_REASON_SILENCE, GAP_REASON_LIVELINESS]},
+        "reason": {"type": "string", "enum": [GAP_REASON_SILENCE, GAP_REASON_LIVELINESS, GAP_REASON_DROPPED]},
         "start_ns": {"type": "integer"},
         "end_ns": {"type": "integer"},
         "duration_s": {"type": "number"},
@@ -104,9 +127,19 @@ _GAP_SCHEMA = {
         "gone": {"type": "string"},
         "back": {"type": "string"},
         "recorder_dropped": {"type": "boolean"},
+        "dropped": {"type": "integer", "description": "reason dropped: samples the recorder received and dropped "
+                                                      "between start_ns and end_ns"},
+        "max_backlog_bytes": {"type": "integer"},
     },
     "required": ["reason", "start_ns", "end_ns", "duration_s"],
 }
+
+
+def part_path(first: str | Path, part: int) -> Path:
+    """The file of part ``part`` (1, 2, ...) of a split recording whose first file is ``first``:
+    part 1 is ``first`` itself, then ``<stem>.part0002<suffix>``, ``<stem>.part0003<suffix>``..."""
+    first = Path(first)
+    return first if part == 1 else first.with_name(f"{first.stem}{PART_SUFFIX}{part:04d}{first.suffix}")
 
 
 def gap_topic(session: str) -> str:
@@ -178,8 +211,13 @@ class SessionRecorder:
     synced after its header and at :meth:`close`. ``status_interval_s``: how often (s) the
     sites' status queryables are queried and their replies recorded (0: never).
     ``gap_threshold_s``: a silence of the control streams longer than this is marked as a gap
-    (0: no silence markers; liveliness gaps are always marked). ``clock``: the monotonic clock
-    that schedules flushes and fsyncs (tests pass a fake one).
+    (0: no silence markers; liveliness gaps are always marked). ``split_interval_s``: start a
+    new part file (:func:`part_path`) at the first flush this long (s) after the part began
+    (None: one file, whose chunk indexes then grow ~10 MB per half hour); at least
+    ``flush_interval_s``. ``max_backlog_bytes``: the most received data (payloads plus
+    ``BACKLOG_ITEM_OVERHEAD_BYTES`` each) waiting for the writer thread; beyond it samples are
+    dropped, counted and marked. ``clock``: the monotonic clock that schedules flushes, fsyncs
+    and splits (tests pass a fake one).
     """
 
     def __init__(self, zenoh_session, session_name: str, path: str | Path,
@@ -188,7 +226,9 @@ class SessionRecorder:
                  compression: str = "zstd", overwrite: bool = True,
                  fsync_interval_s: float | None = DEFAULT_FSYNC_INTERVAL_S,
                  gap_threshold_s: float = DEFAULT_GAP_THRESHOLD_S,
-                 clock: Callable[[], float] = time.monotonic, foxglove: bool = True):
+                 clock: Callable[[], float] = time.monotonic, foxglove: bool = True,
+                 split_interval_s: float | None = DEFAULT_SPLIT_INTERVAL_S,
+                 max_backlog_bytes: int = DEFAULT_MAX_BACKLOG_BYTES):
         if not flush_interval_s > 0:
             raise UserError(f"flush interval must be > 0 s, got {flush_interval_s!r}")
         if status_interval_s < 0:
@@ -197,24 +237,48 @@ class SessionRecorder:
             raise UserError(f"fsync interval must be >= 0 s (or None: never), got {fsync_interval_s!r}")
         if not (math.isfinite(gap_threshold_s) and gap_threshold_s >= 0):
             raise UserError(f"gap threshold must be >= 0 s, got {gap_threshold_s!r}")
+        if split_interval_s is not None and not (math.isfinite(split_interval_s)
+                                                 and split_interval_s >= flush_interval_s):
+            raise UserError(f"split interval must be at least the flush interval ({flush_interval_s!r} s) "
+                            f"or None (one file), got {split_interval_s!r}")
+        if not max_backlog_bytes > 0:
+            raise UserError(f"max backlog must be > 0 bytes, got {max_backlog_bytes!r}")
         self.zenoh = zenoh_session
         self.session_name = keys.check_session_name(session_name)
         self.path = Path(path)
         if self.path.exists() and not overwrite:
             raise UserError(f"{self.path}: already exists (choose another --out, or --force to overwrite)")
+        if split_interval_s is not None and not overwrite:
+            stale = sorted(self.path.parent.glob(f"{self.path.stem}{PART_SUFFIX}*{self.path.suffix}"))
+            if stale:
+                raise UserError(f"{stale[0]}: a part of an earlier recording is there (choose another --out, "
+                                f"or --force to overwrite)")
         if not self.path.parent.is_dir():
             raise UserError(f"{self.path}: directory {self.path.parent} does not exist")
         self.flush_interval_s = float(flush_interval_s)
         self.fsync_interval_s = None if fsync_interval_s is None else float(fsync_interval_s)
         self.status_interval_s = float(status_interval_s)
         self.gap_threshold_s = float(gap_threshold_s)
+        self.split_interval_s = None if split_interval_s is None else float(split_interval_s)
+        self.max_backlog_bytes = int(max_backlog_bytes)
+        self.recording_id = uuid.uuid4().hex  # the same in every part's metadata
+        self.parts: list[Path] = []  # the files written so far, in order (the last one is open)
+        self._part_started_at = 0.0  # clock() when the open part began
+        self._part_offset = 0  # bytes of the finished parts (bytes_written and synced_bytes add them)
         self._clock = clock
         self._last_fsync_at = 0.0  # clock() at the last fsync (set by start)
         self._last_flush_at = 0.0  # clock() at the last flush (set by start)
         self._compression = compression
         self.foxglove = foxglove  # also write the Foxglove channels (telecath.observe.foxglove_mcap)
         self._foxglove: FoxgloveChannels | None = None
-        self._pending: deque = deque()
+        self._foxglove_messages_before = 0  # Foxglove messages of the finished parts
+        self._part_synced = 0  # bytes of the open part at its last fsync
+        self._pending: deque = deque()  # (kind, key, payload, receive ns, publish ns, encoding, size)
+        self._backlog_lock = threading.Lock()
+        self._pending_bytes = 0  # sizes of what is in _pending (under _backlog_lock)
+        self.backlog_high_water_bytes = 0
+        self._peak_since_trim = 0  # the backlog's high water since the heap was last trimmed
+        self._unmarked_drops: tuple[int, int, int] | None = None  # (count, first ns, last ns), under the lock
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._cv = threading.Condition()
@@ -226,17 +290,18 @@ class SessionRecorder:
         self._writer = None
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
-        self._sequence: dict[int, int] = {}
+        self._sequence: dict[str, int] = {}  # topic -> last sequence written (continues across parts)
         self.counts: dict[str, int] = {}  # topic -> messages written
-        self.dropped = 0  # samples not recorded because the writer fell MAX_BACKLOG behind
+        self.dropped = 0  # samples not recorded because max_backlog_bytes were waiting for the writer
         self.error: BaseException | None = None  # what stopped the writer thread, if anything
         self.started_ns: int | None = None
         self.bytes_written = 0
         self.flushes = 0  # periodic or requested flushes done by the writer thread
         self.fsyncs = 0  # os.fsync calls on the file
-        self.synced_bytes = 0  # the file's size at its last fsync: what survives a power loss
+        self.synced_bytes = 0  # bytes of the parts at the open part's last fsync: what survives a power loss
         self.last_fsync_ns: int | None = None  # wall time of the last fsync
-        self.gaps: list[dict] = []  # the gap markers written so far
+        self.gaps: deque[dict] = deque(maxlen=100)  # the last gap markers written
+        self.gap_count = 0  # gap markers written
         # Gap detection state, touched by the writer thread only.
         self._control_keys: set[str] = set()
         self._last_control: tuple[int, str, int] | None = None  # (receive ns, topic, self.dropped then)
@@ -252,34 +317,14 @@ class SessionRecorder:
         self.close()
 
     def start(self) -> "SessionRecorder":
-        compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
-        try:
-            self._file = open(self.path, "wb")
-        except OSError as exc:
-            raise UserError(f"{self.path}: cannot write: {exc.strerror}") from None
-        self._writer = Writer(self._file, compression=compression[self._compression])
-        self._writer.start(profile=PROFILE, library=f"telecath {__version__} (mcap-python)")
         self.started_ns = time.time_ns()
-        self._writer.add_metadata(RECORDING_METADATA, {
-            "session": self.session_name,
-            "started_unix_ns": str(self.started_ns),
-            "zid": str(self.zenoh.zid()),
-            "flush_interval_s": repr(self.flush_interval_s),
-            "fsync_interval_s": "never" if self.fsync_interval_s is None else repr(self.fsync_interval_s),
-            "gap_threshold_s": repr(self.gap_threshold_s),
-            "protocol_version": str(PROTOCOL_VERSION),
-        })
-        if self.foxglove:
-            self._foxglove = FoxgloveChannels(self._writer, self.session_name)
-        self._writer.flush()
         try:
-            self._fsync()  # the header and metadata, and (below) the file's directory entry
-            if self.fsync_interval_s is not None:
-                _fsync_directory(self.path.parent)
+            self._open_part(1)
         except OSError as exc:
-            self._file.close()
-            raise UserError(f"{self.path}: cannot sync: {exc.strerror}") from None
-        self._last_fsync_at = self._last_flush_at = self._clock()
+            if self._file is not None:
+                self._file.close()
+            raise UserError(f"{self.path}: cannot write: {exc.strerror}") from None
+        self._last_fsync_at = self._last_flush_at = self._part_started_at = self._clock()
         writer_thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
         writer_thread.start()
         self._threads.append(writer_thread)
@@ -296,6 +341,51 @@ class SessionRecorder:
             status_thread.start()
             self._threads.append(status_thread)
         return self
+
+    def _open_part(self, part: int) -> None:
+        """Open part ``part`` (1, 2, ...): header, recording metadata, fsync of it and its directory entry."""
+        compression = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+        path = part_path(self.path, part)
+        self._file = open(path, "wb")
+        self.parts.append(path)
+        self._part_synced = 0
+        self._writer = Writer(self._file, compression=compression[self._compression])
+        self._writer.start(profile=PROFILE, library=f"telecath {__version__} (mcap-python)")
+        self._writer.add_metadata(RECORDING_METADATA, {
+            "session": self.session_name,
+            "started_unix_ns": str(self.started_ns),
+            "zid": str(self.zenoh.zid()),
+            "flush_interval_s": repr(self.flush_interval_s),
+            "fsync_interval_s": "never" if self.fsync_interval_s is None else repr(self.fsync_interval_s),
+            "gap_threshold_s": repr(self.gap_threshold_s),
+            "protocol_version": str(PROTOCOL_VERSION),
+            "recording_id": self.recording_id,
+            "part": str(part),
+            "part_started_unix_ns": str(time.time_ns()),
+            "split_interval_s": "never" if self.split_interval_s is None else repr(self.split_interval_s),
+            # The liveliness tokens present when the part began (a part read alone has not seen them appear).
+            "alive_at_start": json.dumps(sorted(k for present in self._alive.values() for k in present)),
+        })
+        self._schemas, self._channels = {}, {}  # registered again, in this file, when next used
+        if self.foxglove:
+            previous = self._foxglove
+            if previous is not None:
+                self._foxglove_messages_before += previous.messages
+            self._foxglove = FoxgloveChannels(self._writer, self.session_name,
+                                              scene=previous.scene if previous is not None else None)
+        self._writer.flush()
+        self._fsync()  # the header and metadata, and (below) the file's directory entry
+        if self.fsync_interval_s is not None:
+            _fsync_directory(path.parent)
+
+    def _finish_part(self) -> None:
+        """Summary and footer of the open part, fsynced (unless never), and the file closed."""
+        self._writer.finish()
+        self._file.flush()
+        self._fsync()
+        self._part_offset += self._file.tell()
+        self.bytes_written = self._part_offset
+        self._file.close()
 
     def close(self, timeout_s: float = 10.0) -> None:
         """Stop subscribing, write what is pending, finish the file (summary and footer), fsync it."""
@@ -326,29 +416,40 @@ class SessionRecorder:
         return sum(list(self.counts.values()))
 
     def stats(self) -> dict:
+        foxglove = self._foxglove_messages_before + (self._foxglove.messages if self._foxglove is not None else 0)
         return {"path": str(self.path), "messages": self.message_count, "channels": len(self.counts),
                 "dropped": self.dropped, "bytes": self.bytes_written, "synced_bytes": self.synced_bytes,
-                "fsyncs": self.fsyncs, "gaps": len(self.gaps), "per_channel": dict(self.counts),
-                "foxglove_messages": self._foxglove.messages if self._foxglove is not None else 0}
+                "fsyncs": self.fsyncs, "gaps": self.gap_count, "per_channel": dict(self.counts),
+                "foxglove_messages": foxglove, "parts": [str(path) for path in self.parts],
+                "backlog_high_water_bytes": self.backlog_high_water_bytes}
 
     # -- Zenoh callbacks: only append
 
-    def _enqueue(self, item: tuple) -> None:
-        if len(self._pending) >= MAX_BACKLOG:
-            self.dropped += 1
-            return
-        self._pending.append(item)
+    def _enqueue(self, kind: str, key: str, payload: bytes, log_ns: int, publish_ns: int | None,
+                 encoding: str) -> None:
+        size = len(payload) + BACKLOG_ITEM_OVERHEAD_BYTES
+        with self._backlog_lock:
+            if self._pending_bytes + size > self.max_backlog_bytes:
+                self.dropped += 1
+                count, first_ns, _ = self._unmarked_drops or (0, log_ns, log_ns)
+                self._unmarked_drops = (count + 1, first_ns, log_ns)
+                return
+            self._pending_bytes += size
+            if self._pending_bytes > self._peak_since_trim:
+                self._peak_since_trim = self._pending_bytes
+                self.backlog_high_water_bytes = max(self.backlog_high_water_bytes, self._pending_bytes)
+            self._pending.append((kind, key, payload, log_ns, publish_ns, encoding, size))
 
     def _on_sample(self, sample) -> None:
         if sample.kind != _PUT:
             return
-        self._enqueue((KIND_SAMPLE, str(sample.key_expr), sample.payload.to_bytes(), time.time_ns(),
-                       ntp64_to_unix_ns(sample.timestamp), str(sample.encoding)))
+        self._enqueue(KIND_SAMPLE, str(sample.key_expr), sample.payload.to_bytes(), time.time_ns(),
+                      ntp64_to_unix_ns(sample.timestamp), str(sample.encoding))
 
     def _on_liveliness(self, sample) -> None:
         key = str(sample.key_expr)
         payload = json.dumps({"key": key, "alive": sample.kind == _PUT}).encode()
-        self._enqueue((KIND_LIVELINESS, key, payload, time.time_ns(), ntp64_to_unix_ns(sample.timestamp), ""))
+        self._enqueue(KIND_LIVELINESS, key, payload, time.time_ns(), ntp64_to_unix_ns(sample.timestamp), "")
 
     def _status_loop(self) -> None:
         # One query per site: sites answer on the query's key, so a wildcard query would
@@ -359,8 +460,8 @@ class SessionRecorder:
                 try:
                     for reply in self.zenoh.get(key, timeout=min(0.5, max(self.status_interval_s, 0.1))):
                         if reply.ok is not None:
-                            self._enqueue((KIND_STATUS, key, reply.ok.payload.to_bytes(), time.time_ns(),
-                                           ntp64_to_unix_ns(reply.ok.timestamp), ""))
+                            self._enqueue(KIND_STATUS, key, reply.ok.payload.to_bytes(), time.time_ns(),
+                                          ntp64_to_unix_ns(reply.ok.timestamp), "")
                 except Exception:  # the session is closing under us
                     if self._stop.is_set():
                         return
@@ -377,10 +478,11 @@ class SessionRecorder:
         if self.fsync_interval_s is None:
             return
         size = self._file.tell()
-        if size <= self.synced_bytes:
+        if size <= self._part_synced:
             return
         os.fsync(self._file.fileno())
-        self.synced_bytes = size
+        self._part_synced = size
+        self.synced_bytes = self._part_offset + size
         self.fsyncs += 1
         self.last_fsync_ns = time.time_ns()
 
@@ -399,22 +501,25 @@ class SessionRecorder:
                 if stopping:
                     break
                 if requested > self._flush_done or now - last_flush >= self.flush_interval_s:
+                    self._mark_drops()
                     self._writer.flush()
-                    self.bytes_written = self._file.tell()
+                    self.bytes_written = self._part_offset + self._file.tell()
                     last_flush = now
                     if (self.fsync_interval_s is not None
                             and now - self._last_fsync_at >= self.fsync_interval_s
                             and self.bytes_written > self.synced_bytes):
                         self._fsync()
                         self._last_fsync_at = now
+                    if self.split_interval_s is not None and now - self._part_started_at >= self.split_interval_s:
+                        self._finish_part()  # fsynced: the next part starts with nothing unsynced
+                        self._open_part(len(self.parts) + 1)
+                        self._part_started_at = self._last_fsync_at = now
                     self.flushes += 1  # after its fsync: a flush counted is a flush whose fsync is done
                     with self._cv:
                         self._flush_done = requested
                         self._cv.notify_all()
-            self._writer.finish()
-            self._file.flush()
-            self.bytes_written = self._file.tell()
-            self._fsync()
+            self._mark_drops()
+            self._finish_part()
         except BaseException as exc:  # disk full, file closed...: keep it for the caller
             self.error = exc
         finally:
@@ -429,8 +534,13 @@ class SessionRecorder:
     def _drain(self) -> None:
         pending = self._pending
         control_keys = self._control_keys
+        lock = self._backlog_lock
+        drained = False
         while pending:
-            kind, key, payload, log_ns, publish_ns, encoding = pending.popleft()
+            kind, key, payload, log_ns, publish_ns, encoding, size = pending.popleft()
+            with lock:
+                self._pending_bytes -= size
+            drained = True
             channel_id = self._channels.get(key)
             if channel_id is None:
                 channel_id = self._register_channel(kind, key, encoding)
@@ -441,9 +551,22 @@ class SessionRecorder:
             self._add(channel_id, key, payload, log_ns, publish_ns)
             if self._foxglove is not None:
                 derive_foxglove(self._foxglove, kind, key, payload, log_ns)
+        if drained and self._peak_since_trim >= TRIM_AFTER_BACKLOG_BYTES:
+            self._peak_since_trim = 0
+            _return_freed_memory()
+
+    def _mark_drops(self) -> None:
+        """A gap marker for the samples dropped since the last one (the backlog was full), if any."""
+        with self._backlog_lock:
+            drops, self._unmarked_drops = self._unmarked_drops, None
+        if drops is not None:
+            count, first_ns, last_ns = drops
+            self._write_gap({"reason": GAP_REASON_DROPPED, "start_ns": first_ns, "end_ns": last_ns,
+                             "duration_s": round((last_ns - first_ns) / 1e9, 6), "dropped": count,
+                             "max_backlog_bytes": self.max_backlog_bytes})
 
     def _add(self, channel_id: int, key: str, payload: bytes, log_ns: int, publish_ns: int | None) -> None:
-        sequence = self._sequence[channel_id] = self._sequence[channel_id] + 1
+        sequence = self._sequence[key] = self._sequence.get(key, 0) + 1
         self._writer.add_message(channel_id, log_time=log_ns, data=payload,
                                  publish_time=publish_ns if publish_ns is not None else log_ns,
                                  sequence=sequence & 0xFFFFFFFF)
@@ -493,6 +616,7 @@ class SessionRecorder:
             channel_id = self._register_channel(KIND_GAP, topic, "")
         self._add(channel_id, topic, json.dumps(marker).encode(), marker["end_ns"], marker["end_ns"])
         self.gaps.append(marker)
+        self.gap_count += 1
 
     def _register_channel(self, kind: str, key: str, zenoh_encoding: str) -> int:
         info = TopicInfo.of(key)
@@ -513,8 +637,7 @@ class SessionRecorder:
             "zenoh_encoding": zenoh_encoding,
         })
         self._channels[key] = channel_id
-        self._sequence[channel_id] = 0
-        self.counts[key] = 0
+        self.counts.setdefault(key, 0)
         return channel_id
 
 
@@ -524,6 +647,25 @@ def derive_foxglove(channels: FoxgloveChannels, kind: str, key: str, payload: by
         channels.add_sample(key, payload, log_ns)
     elif kind == KIND_STATUS:
         channels.add_status(payload, log_ns)
+
+
+def _malloc_trim():
+    """glibc's ``malloc_trim`` (None elsewhere): gives the heap's free pages back to the OS."""
+    name = ctypes.util.find_library("c")
+    try:
+        return ctypes.CDLL(name).malloc_trim if name else None
+    except (OSError, AttributeError):
+        return None
+
+
+_MALLOC_TRIM = _malloc_trim()
+
+
+def _return_freed_memory() -> None:
+    """After a large backlog drained: the allocator keeps the pages it freed (measured: a drained
+    500 000-sample backlog left 125 MB of RSS; ``malloc_trim(0)`` gave it back)."""
+    if _MALLOC_TRIM is not None:
+        _MALLOC_TRIM(0)
 
 
 def _fsync_directory(directory: Path) -> None:
@@ -555,46 +697,65 @@ class RecordedMessage:
 
 @dataclass
 class RecordingInfo:
-    """What reading a file found besides messages (filled in as :class:`Recording` is iterated)."""
+    """What reading a recording found besides messages (filled in as :class:`Recording` is iterated);
+    for a split set, over all its parts (``metadata``, ``library`` and ``profile`` from the first)."""
 
     library: str = ""
     profile: str = ""
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
-    complete: bool = False  # the footer was reached: the recorder finished cleanly
-    truncated: bool = False  # the file ends without its footer (a killed recorder, a power cut)
-    valid_bytes: int = 0  # the file's bytes read as complete records (its size when it ends at one)
-    size_bytes: int = 0  # the file's size
+    complete: bool = False  # every part's footer was reached: the recorder finished cleanly
+    truncated: bool = False  # a part ends without its footer (a killed recorder, a power cut)
+    valid_bytes: int = 0  # the parts' bytes read as complete records (their size when they end at one)
+    size_bytes: int = 0  # the parts' sizes
+    parts: list[str] = field(default_factory=list)  # the files read, in order
 
 
 class Recording:
-    """One pass over an MCAP file's messages, in file order, tolerant of a truncated tail.
+    """One pass over a recording's messages, in file order, tolerant of a truncated tail.
 
-    A file that was being written when its recorder was killed ends without summary and
-    footer and maybe inside a chunk: iteration stops at the last complete record and sets
-    ``info.truncated``. Anything else unreadable raises :class:`UserError`.
+    ``path``: an MCAP file, or the first file of a split recording (then its parts follow, see
+    :func:`recording_parts`), or a directory holding one recording. A file that was being
+    written when its recorder was killed ends without summary and footer and maybe inside a
+    chunk: iteration stops at its last complete record and sets ``info.truncated``. Anything
+    else unreadable raises :class:`UserError`.
     """
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        if not self.path.is_file():
+        if not self.path.exists():
             raise UserError(f"{self.path}: no such file")
+        self.parts = recording_parts(self.path)
         self.info = RecordingInfo()
 
     def __iter__(self) -> Iterator[RecordedMessage]:
+        info = self.info
+        info.parts = [str(part) for part in self.parts]
+        complete = []
+        for part in self.parts:
+            complete.append(False)
+            for message in self._read_file(part, info.valid_bytes):
+                yield message
+            complete[-1] = self._footer_seen
+        info.complete = all(complete)
+
+    def _read_file(self, path: Path, bytes_before: int) -> Iterator[RecordedMessage]:
+        """The messages of one file; adds what it finds to ``self.info``."""
         channels: dict[int, Channel] = {}
-        with open(self.path, "rb") as f:
-            self.info.size_bytes = os.fstat(f.fileno()).st_size
+        self._footer_seen = False
+        info = self.info
+        with open(path, "rb") as f:
+            info.size_bytes += os.fstat(f.fileno()).st_size
             reads = _ExactReads(f)
             records = StreamReader(reads, validate_crcs=True).records
             footer_seen = False
             try:
                 for record in records:
                     # A record (all of a chunk's, for its messages) is yielded once read whole.
-                    self.info.valid_bytes = reads.offset
+                    info.valid_bytes = bytes_before + reads.offset
                     if isinstance(record, Message):
                         channel = channels.get(record.channel_id)
                         if channel is None:
-                            raise UserError(f"{self.path}: corrupt MCAP file: message on unknown channel "
+                            raise UserError(f"{path}: corrupt MCAP file: message on unknown channel "
                                             f"{record.channel_id}")
                         yield RecordedMessage(channel.topic, channel.metadata.get("kind", KIND_SAMPLE),
                                               channel.metadata.get("stream", TopicInfo.of(channel.topic).stream),
@@ -603,24 +764,87 @@ class Recording:
                     elif isinstance(record, Channel):
                         channels[record.id] = record
                     elif isinstance(record, Header):
-                        self.info.library, self.info.profile = record.library, record.profile
+                        if not info.library:
+                            info.library, info.profile = record.library, record.profile
                     elif isinstance(record, Metadata):
-                        self.info.metadata[record.name] = dict(record.metadata)
+                        info.metadata.setdefault(record.name, dict(record.metadata))
                     elif isinstance(record, Footer):
                         footer_seen = True
                 # Complete only if the closing magic after the footer was read too.
-                self.info.complete = footer_seen
-                self.info.valid_bytes = reads.offset
+                self._footer_seen = footer_seen
+                info.valid_bytes = bytes_before + reads.offset
             except EndOfFile:
-                self.info.truncated = True
+                info.truncated = True
             except UserError:
                 raise
             except (McapError, ValueError, msgspec.DecodeError, UnicodeDecodeError, OSError) as exc:
                 if "magic" in str(exc).lower() or type(exc).__name__ == "InvalidMagic":
-                    raise UserError(f"{self.path}: not an MCAP file") from None
-                raise UserError(f"{self.path}: corrupt MCAP file: {type(exc).__name__}: {exc}") from None
+                    raise UserError(f"{path}: not an MCAP file") from None
+                raise UserError(f"{path}: corrupt MCAP file: {type(exc).__name__}: {exc}") from None
             except Exception as exc:  # zstd/lz4 errors on a damaged chunk
-                raise UserError(f"{self.path}: corrupt MCAP file: {type(exc).__name__}: {exc}") from None
+                raise UserError(f"{path}: corrupt MCAP file: {type(exc).__name__}: {exc}") from None
+
+
+def recording_parts(path: str | Path) -> list[Path]:
+    """The files of the recording at ``path``, in order.
+
+    A file: itself, followed by its later parts when it is part 1 of a split recording (the files
+    :func:`part_path` names that carry the same ``recording_id``); a later part alone is just
+    itself. A directory: the parts of the one recording it holds (a UserError if none or several).
+    A missing middle part is a UserError (the set would read with a hole in it).
+    """
+    path = Path(path)
+    if path.is_dir():
+        return _parts_in_directory(path)
+    if not path.is_file():
+        raise UserError(f"{path}: no such file")
+    metadata = _recording_metadata(path)
+    if metadata is None or metadata.get("part") != "1" or not metadata.get("recording_id"):
+        return [path]
+    recording_id = metadata["recording_id"]
+    found: dict[int, Path] = {}
+    for candidate in path.parent.glob(f"{path.stem}{PART_SUFFIX}*{path.suffix}"):
+        number = candidate.name[len(path.stem) + len(PART_SUFFIX):len(candidate.name) - len(path.suffix)]
+        if not number.isdigit() or part_path(path, int(number)) != candidate:
+            continue
+        other = _recording_metadata(candidate)
+        if other is not None and other.get("recording_id") == recording_id and other.get("part") == str(int(number)):
+            found[int(number)] = candidate
+    parts = [path]
+    for number in range(2, max(found, default=1) + 1):
+        if number not in found:
+            raise UserError(f"{part_path(path, number)}: missing: part {number} of the recording {path}, "
+                            f"which has parts up to {max(found)}")
+        parts.append(found[number])
+    return parts
+
+
+def _parts_in_directory(directory: Path) -> list[Path]:
+    firsts = []
+    for candidate in sorted(directory.glob("*.mcap")):
+        metadata = _recording_metadata(candidate)
+        if metadata is None or metadata.get("part", "1") == "1":
+            firsts.append(candidate)
+    if not firsts:
+        raise UserError(f"{directory}: no recording (.mcap file) in this directory")
+    if len(firsts) > 1:
+        names = ", ".join(first.name for first in firsts[:4]) + (", ..." if len(firsts) > 4 else "")
+        raise UserError(f"{directory}: holds {len(firsts)} recordings ({names}): name the first file of one")
+    return recording_parts(firsts[0])
+
+
+def _recording_metadata(path: Path) -> dict[str, str] | None:
+    """The recorder's metadata record of a file (right after its header), None if it has none or is unreadable."""
+    try:
+        with open(path, "rb") as f:
+            for record in StreamReader(_ExactReads(f), validate_crcs=True).records:
+                if isinstance(record, Metadata) and record.name == RECORDING_METADATA:
+                    return dict(record.metadata)
+                if not isinstance(record, (Header, Metadata)):
+                    return None  # the recorder writes it before anything else
+    except Exception:  # not an MCAP file, cut in its header...: not a part of a set
+        return None
+    return None
 
 
 class _ExactReads:
@@ -643,7 +867,8 @@ class _ExactReads:
 
 
 def read_recording(path: str | Path) -> Recording:
-    """An iterable of the file's :class:`RecordedMessage` (see :class:`Recording`)."""
+    """An iterable of the recording's :class:`RecordedMessage`: a file, a split set's first file or its
+    directory (see :class:`Recording`)."""
     return Recording(path)
 
 
@@ -693,6 +918,7 @@ def summarize(path: str | Path) -> dict:
     info = recording.info
     return {
         "path": str(recording.path),
+        "parts": info.parts,
         "complete": info.complete,
         "truncated": info.truncated,
         "size_bytes": info.size_bytes,
@@ -714,7 +940,8 @@ def _iso(ns: int) -> str:
 
 def repair(src: str | Path, dst: str | Path) -> dict:
     """Rewrite a (possibly truncated) recording as a finished MCAP file, its Foxglove channels derived afresh
-    from the received bytes; returns its :func:`summarize`."""
+    from the received bytes; returns its :func:`summarize`. A split set (``src`` its first file or its
+    directory) becomes one file."""
     return _rewrite(src, dst, "--repair", "repaired")
 
 
@@ -726,9 +953,9 @@ def convert_for_foxglove(src: str | Path, dst: str | Path) -> dict:
 
 def _rewrite(src: str | Path, dst: str | Path, flag: str, note: str) -> dict:
     src, dst = Path(src), Path(dst)
-    if src.resolve() == dst.resolve():
-        raise UserError(f"{flag}: the output must be another file than the input")
     recording = read_recording(src)
+    if dst.resolve() in {part.resolve() for part in recording.parts}:
+        raise UserError(f"{flag}: the output must be another file than the input")
     with open(dst, "wb") as f:
         writer = Writer(f)
         writer.start(profile=PROFILE, library=f"telecath {__version__} ({note})")
@@ -741,8 +968,7 @@ def _rewrite(src: str | Path, dst: str | Path, flag: str, note: str) -> dict:
             if message.kind == KIND_FOXGLOVE:
                 continue  # derived afresh below, from the received bytes
             if not wrote_metadata:
-                for name, data in recording.info.metadata.items():
-                    writer.add_metadata(name, data)
+                _write_metadata(writer, recording)
                 wrote_metadata = True
             channel_id = channels.get(message.topic)
             if channel_id is None:
@@ -765,10 +991,18 @@ def _rewrite(src: str | Path, dst: str | Path, flag: str, note: str) -> dict:
                 derived = FoxgloveChannels(writer, session or TopicInfo.of(message.topic).session)
             derive_foxglove(derived, message.kind, message.topic, message.data, message.log_time_ns)
         if not wrote_metadata:
-            for name, data in recording.info.metadata.items():
-                writer.add_metadata(name, data)
+            _write_metadata(writer, recording)
         writer.finish()
     return summarize(dst)
+
+
+def _write_metadata(writer: Writer, recording: Recording) -> None:
+    """The recording's metadata records; a rewritten split set is one file (a new ``recording_id``, part 1)."""
+    for name, data in recording.info.metadata.items():
+        if name == RECORDING_METADATA and "recording_id" in data:
+            data = {**data, "recording_id": uuid.uuid4().hex, "part": "1",
+                    "rewritten_from_parts": str(len(recording.parts))}
+        writer.add_metadata(name, data)
 
 
 # ----------------------------------------------------------------------------- re-publishing
@@ -845,6 +1079,6 @@ def publish_recording(zenoh_session, path: str | Path, target_session: str | Non
 __all__ = [
     "SessionRecorder", "Recording", "RecordedMessage", "RecordingInfo", "read_recording", "summarize",
     "decode_payload", "repair", "convert_for_foxglove", "publish_recording", "live_sites", "retarget_key",
-    "stream_schema",
+    "stream_schema", "part_path", "recording_parts",
     "KIND_SAMPLE", "KIND_STATUS", "KIND_LIVELINESS", "KIND_GAP", "gap_topic",
 ]
