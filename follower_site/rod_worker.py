@@ -78,7 +78,7 @@ class RodStepper:
         from sim.vessel import step_rod_in_vessel, substep_rod_in_vessel
 
         wall_from = wall_z if self._wall_z_m is None else self._wall_z_m
-        resting = dataclasses.replace(before, history=-self.model.c0 * before.aux)
+        resting = dataclasses.replace(before, history=-self.model.c0 * before.aux, previous_nodes=None, earlier_nodes=None)
         attempts = [(before, self._previous_aux, m) for m in SUBSTEPS] + [(resting, before.aux, 1),
                                                                           (resting, before.aux, SUBSTEPS[-1])]
         for start, previous_aux, m in attempts:

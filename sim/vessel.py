@@ -161,6 +161,8 @@ def step_rod_in_vessel(model, state, loads, wall: VesselWall, wall_z_m: float, w
     Returns (new state, wall force on the tip (3,) N in the base frame)."""
 
     def wall_force(tip):  # tip (k, 3, 8): [p, R, n, m, q, w]
+        if np.all(tip[:, 2, 0] <= wall_z_m):  # no tip reaches the wall: no normal force, so no friction
+            return np.zeros((tip.shape[0], 3))
         velocity = np.einsum("kij,kj->ki", tip[:, :, 1:4], tip[:, :, 6])  # body -> base frame
         return wall.tip_force_rod(tip[:, :, 0], velocity, wall_z_m, wall_velocity_m_s)
 
@@ -199,8 +201,10 @@ def substep_rod_in_vessel(model, fine_model, state, previous_aux: np.ndarray, lo
     rates = _rates(model, state, previous_aux)
     start_aux = state.aux
     fine = _with_history(fine_model, state, state.aux - fine_model.dt * rates, rates)
+    previous_nodes = None if state.previous_nodes is None else state.nodes - (state.nodes - state.previous_nodes) / m
     fine = dataclasses.replace(fine, previous_base_wrench=state.base_wrench
-                               - (state.base_wrench - state.previous_base_wrench) / m)
+                               - (state.base_wrench - state.previous_base_wrench) / m,
+                               previous_nodes=previous_nodes, earlier_nodes=None)
     before = start_aux
     force = np.zeros(3)
     for i in range(1, m + 1):
@@ -210,7 +214,8 @@ def substep_rod_in_vessel(model, fine_model, state, previous_aux: np.ndarray, lo
     rates = _rates(fine_model, fine, before)
     coarse = _with_history(model, fine, start_aux, rates)
     # the predictor (2 x_now - x_before) extrapolates one coarse step from here
-    return dataclasses.replace(coarse, previous_base_wrench=state.base_wrench), force, m
+    return dataclasses.replace(coarse, previous_base_wrench=state.base_wrench, previous_nodes=state.nodes,
+                               earlier_nodes=None), force, m
 
 
 __all__ = ["VesselWall", "Introducer", "Lumen", "VesselEnvironment", "step_rod_in_vessel", "substep_rod_in_vessel"]

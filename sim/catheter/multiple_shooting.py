@@ -11,9 +11,11 @@ intervals. Newton's matrix is block bidiagonal: the blocks A_i = dPhi_i/dy_i (24
 finite differences coloured by state component (all nodes perturbed together: 24 perturbed copies
 of the rod in one evaluation) and are reused across iterations and steps (modified Newton), refreshed
 when the residual stops falling fast. The linear system is condensed onto the six base unknowns
-(dy_i = M_i dx + c_i, M_0 selects n0, m0), so a solve is N small matrix-vector products plus a 6 x 6
-solve; the tip's Jacobian (a contact force changes it from step to step) is taken fresh every iteration.
-The predictor is the linear extrapolation of the last two steps' nodes.
+(dy_i = M_i dx + c_i, M_0 selects n0, m0), so a solve is one banded triangular solve (BLAS dtbsv)
+plus a 6 x 6 solve; the tip's Jacobian (a contact force changes it from step to step) is taken fresh
+every iteration. The predictor is the quadratic extrapolation of the last three steps' nodes, and the
+last update is applied without another evaluation once the iteration before it shows it will land
+below the tolerances.
 
 Converged, the nodes are the single-shooting solution of the same scheme to the solver tolerance
 (defects below ``DEFECT_TOLERANCE`` of each column's scale, the tip residual below the model's
@@ -25,6 +27,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg.blas import dtbsv
 
 from sim.catheter.rod import euler_update
 
@@ -50,6 +53,7 @@ class JacobianCache:
 
     blocks: np.ndarray | None = None
     sensitivities: np.ndarray | None = None
+    band: np.ndarray | None = None  # the blocks in band storage (see MultipleShootingStep.band)
     refreshes: int = 0
 
 
@@ -70,6 +74,10 @@ for _i in range(3):
     _BASE_UNKNOWNS[8 * _i + 5, 3 + _i] = 1.0
 
 
+_POSITION = np.array([0, 8, 16])  # p's entries in a flattened node
+_NOT_POSITION = np.setdiff1d(np.arange(STATE_SIZE), _POSITION)
+
+
 class MultipleShootingStep:
     """Solve one step's node equations. ``transition(rows (k, 3, 8), constants (k, 111))`` returns
     (next rows (k, 3, 8), strains (k, 3, 2)); ``tip_residual(tips (k, 3, 8))`` the scaled tip residual
@@ -85,7 +93,7 @@ class MultipleShootingStep:
         self.intervals = point_constants.shape[0]
         self.scale = scale
         self.tolerance = tolerance
-        self._fd_constants = np.repeat(point_constants, STATE_SIZE + 1, axis=0)
+        self._fd_constants = np.repeat(point_constants, _NOT_POSITION.size + 1, axis=0)
         self._steps = FD_RELATIVE_STEP * scale.reshape(STATE_SIZE)
         self.evaluations = 0
 
@@ -106,15 +114,19 @@ class MultipleShootingStep:
         return nodes[1:] - mapped, tips[0], tip_jacobian, strains
 
     def blocks(self, nodes: np.ndarray) -> np.ndarray:
-        """A_i = dPhi_i/dy_i (N, 24, 24) by forward differences, all nodes perturbed together."""
-        n, size = self.intervals, STATE_SIZE
-        rows = np.repeat(nodes[:-1].reshape(n, 1, size), size + 1, axis=1)  # (N, 25, 24)
-        steps = self._steps * (1.0 + np.abs(nodes[:-1].reshape(n, size)) / self.scale.reshape(size))  # (N, 24)
-        idx = np.arange(size)
-        rows[:, idx + 1, idx] += steps
-        mapped, _ = self.transition(rows.reshape(n * (size + 1), 3, 8), self._fd_constants)
-        mapped = mapped.reshape(n, size + 1, size)
-        return ((mapped[:, 1:] - mapped[:, :1]) / steps[:, :, None]).transpose(0, 2, 1)
+        """A_i = dPhi_i/dy_i (N, 24, 24) by forward differences, all nodes perturbed together. Phi
+        moves p by a chord that does not depend on p, so the p columns are the identity's."""
+        n, size, moved = self.intervals, STATE_SIZE, _NOT_POSITION.size
+        rows = np.repeat(nodes[:-1].reshape(n, 1, size), moved + 1, axis=1)  # (N, 22, 24)
+        steps = self._steps[_NOT_POSITION] * (1.0 + np.abs(nodes[:-1].reshape(n, size)[:, _NOT_POSITION])
+                                               / self.scale.reshape(size)[_NOT_POSITION])  # (N, 21)
+        rows[:, np.arange(1, moved + 1), _NOT_POSITION] += steps
+        mapped, _ = self.transition(rows.reshape(n * (moved + 1), 3, 8), self._fd_constants)
+        mapped = mapped.reshape(n, moved + 1, size)
+        out = np.zeros((n, size, size))
+        out[:, :, _NOT_POSITION] = ((mapped[:, 1:] - mapped[:, :1]) / steps[:, :, None]).transpose(0, 2, 1)
+        out[:, _POSITION, _POSITION] = 1.0
+        return out
 
     @staticmethod
     def sensitivities(blocks: np.ndarray) -> np.ndarray:
@@ -125,15 +137,25 @@ class MultipleShootingStep:
             out[i + 1] = block @ out[i]
         return out
 
+    @staticmethod
+    def band(blocks: np.ndarray) -> np.ndarray:
+        """The unit lower-triangular block-bidiagonal matrix of c_{i+1} - A_i c_i = -d_i, c_0 = 0, in
+        BLAS band storage (48, (N+1)*24): entry (row, col) at [row - col, col] (the diagonal, row 0,
+        is implied)."""
+        n, size = blocks.shape[0], STATE_SIZE
+        band = np.zeros((2 * size, (n + 1) * size), order="F")
+        i, r, c = np.meshgrid(np.arange(n), np.arange(size), np.arange(size), indexing="ij")
+        band[size + r - c, i * size + c] = -blocks
+        return band
+
     def newton_update(self, defects, tip_residual, tip_jacobian, cache: JacobianCache) -> np.ndarray:
         """The Newton correction (N+1, 3, 8) of the block-bidiagonal system dy_{i+1} = A_i dy_i - d_i,
-        condensed as dy_i = M_i dx + c_i (c_i: the correction with the base unknowns dx held)."""
+        condensed as dy_i = M_i dx + c_i (c_i: the correction with the base unknowns dx held, one
+        banded triangular solve)."""
         n = self.intervals
-        flat_defects = defects.reshape(n, STATE_SIZE)
-        offsets = np.empty((n + 1, STATE_SIZE))
-        offsets[0] = 0.0
-        for i, block in enumerate(cache.blocks):
-            offsets[i + 1] = block @ offsets[i] - flat_defects[i]
+        rhs = np.zeros((n + 1) * STATE_SIZE)
+        rhs[STATE_SIZE:] = -defects.reshape(-1)
+        offsets = dtbsv(2 * STATE_SIZE - 1, cache.band, rhs, lower=1, diag=1).reshape(n + 1, STATE_SIZE)
         try:
             base = np.linalg.solve(tip_jacobian @ cache.sensitivities[-1], -(tip_residual + tip_jacobian @ offsets[-1]))
         except np.linalg.LinAlgError as exc:
@@ -196,6 +218,7 @@ class MultipleShootingStep:
     def _refresh(self, nodes: np.ndarray, cache: JacobianCache) -> None:
         cache.blocks = self.blocks(nodes)
         cache.sensitivities = self.sensitivities(cache.blocks)
+        cache.band = self.band(cache.blocks)
         cache.refreshes += 1
 
 
