@@ -37,9 +37,12 @@ def _closed(capsys, out, scenario, *argv: str) -> dict:
     return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
 
 
-def test_closed_loop_is_reported_beside_open_loop_with_overlaid_figures(capsys, tmp_path, small_scenario):
+def test_closed_loop_is_reported_beside_open_loop_with_overlaid_figures_and_the_same_seed_repeats_it(
+        capsys, tmp_path, small_scenario):
     summary = _closed(capsys, tmp_path / "a", small_scenario, "--delay", "50ms", "--loss", "5%")
     rows = summary["closed_loop"]["rows"]
+    again = _closed(capsys, tmp_path / "b", small_scenario, "--delay", "50ms", "--loss", "5%", "--no-plots")
+    assert again["closed_loop"]["rows"] == rows  # lockstep: the same seed, the same numbers
     assert [(r["scenario"], r["plane"]) for r in rows] == [("small", p) for p in ("x-y", "x-z", "y-z")]
     assert all(r["cell"] == "both ways: delay 50ms, loss 5% (bernoulli)" for r in rows)
     assert all(r["closed_holds"] == 0 for r in rows)
@@ -54,12 +57,6 @@ def test_closed_loop_is_reported_beside_open_loop_with_overlaid_figures(capsys, 
     assert summary["closed_loop"]["figures"] == [str(tmp_path / "a" / "small_open_vs_closed.png")]
     assert (tmp_path / "a" / "small_open_vs_closed.png").stat().st_size > 10_000
     assert summary["control"] == "closed" and "Closed loop" in (tmp_path / "a" / "report.md").read_text()
-
-
-def test_the_same_seed_gives_the_same_closed_loop_numbers(capsys, tmp_path, small_scenario):
-    first = _closed(capsys, tmp_path / "a", small_scenario, "--no-plots")["closed_loop"]["rows"]
-    second = _closed(capsys, tmp_path / "b", small_scenario, "--no-plots")["closed_loop"]["rows"]
-    assert first == second
 
 
 # Without --lockstep the comparison runs over the real-time sites: tests/integration/test_closed_loop_paths.py
