@@ -62,7 +62,8 @@ def _fifo_permitted() -> bool:
 # The spec's HOLD bound (watchdog + 50 ms) belongs to a follower the scheduler runs on time, as the
 # shipped units run it (deploy/README.md); at normal priority a busy 2-core box delays a tick by
 # tens of ms now and then (measured: HOLD 158 ms after a cut beside two busy loops).
-REALTIME_FOLLOWER = ("--rt-priority", "20") if _fifo_permitted() else ()
+REALTIME_SITE = ("--rt-priority", "20") if _fifo_permitted() else ()
+REALTIME_FOLLOWER = REALTIME_SITE
 
 
 def stopping_distance() -> tuple[float, float, float]:

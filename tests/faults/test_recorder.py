@@ -8,7 +8,7 @@ import time
 import pytest
 
 from tests.conftest import SiteProcess, site_status
-from tests.faults._support import Watch, recorder, resumed_on_exit, sigcont, sigstop, wait_status
+from tests.faults._support import REALTIME_SITE, Watch, recorder, resumed_on_exit, sigcont, sigstop, wait_status
 from transport.session import TransportConfig, open_session
 
 pytestmark = pytest.mark.integration
@@ -30,13 +30,18 @@ def _rate(before, after) -> float:
 
 def test_a_stopped_or_killed_recorder_costs_the_control_path_nothing(endpoint, tmp_path):
     """Loop rates are compared with a quiet spell measured just before (a loaded 2-core machine runs
-    a Python 1 kHz loop below 1 kHz now and then); HOLDs and mode changes are not allowed at all."""
+    a Python 1 kHz loop below 1 kHz now and then); HOLDs and mode changes are not allowed at all. Both
+    sites run SCHED_FIFO where the test may grant it, as the shipped units do: at normal priority a
+    busy box starved the command stream past the follower's 100 ms watchdog (a HOLD the recorder had
+    no part in)."""
     session = "recorderfault"
-    follower = SiteProcess("follower", "--session", session, "--listen", endpoint, summary=tmp_path / "f.json")
+    follower = SiteProcess("follower", "--session", session, "--listen", endpoint, *REALTIME_SITE,
+                           summary=tmp_path / "f.json")
     master = rec = z = watch = None
     try:
         follower.wait_ready()
-        master = SiteProcess("master", "--session", session, "--connect", endpoint, "--operator", "sweep")
+        master = SiteProcess("master", "--session", session, "--connect", endpoint, "--operator", "sweep",
+                             *REALTIME_SITE)
         master.wait_ready()
         z = open_session(TransportConfig(connect=(endpoint,)))
         watch = Watch(z, session)
