@@ -49,7 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split-minutes", default=DEFAULT_SPLIT_MINUTES, metavar="MINUTES",
                         help="finish the file and go on in the next part (FILE.part0002.mcap, ...) this often, "
                              "which bounds the recorder's memory; each part is a complete MCAP file and telecath "
-                             "replay FILE.mcap reads them all (0: one file, memory grows ~10 MB per half hour; "
+                             "replay FILE.mcap reads them all (0: one file, memory grows ~8 MB per half hour; "
                              f"default {DEFAULT_SPLIT_MINUTES})")
     parser.add_argument("--status-interval", default="1s", metavar="DURATION",
                         help="record the sites' status snapshots this often (0: never; default 1s)")

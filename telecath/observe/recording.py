@@ -30,17 +30,21 @@ silence (``reason: "silence"``), and when a site's liveliness token reappears af
 disappeared (``reason: "liveliness"``). :func:`summarize` lists them under ``gaps``.
 
 Split files (bounded memory): the ``mcap`` Writer keeps every chunk's index in memory for the
-summary it writes at the end (about 3 KB per chunk of ~30 channels: 10 MB per half hour at a
-0.5 s flush), so every ``split_interval_s`` (default 10 min) the writer thread finishes the
-file at a flush boundary (summary, footer, fsync) and goes on in the next one: ``run.mcap``,
-``run.part0002.mcap``, ``run.part0003.mcap``... Every part is a complete MCAP file with its own
-summary, and the recording metadata (same ``recording_id``, its ``part`` number). Readers here
+summary it writes at the end (measured: ~2.3 KB per chunk of a 1 kHz session with its Foxglove
+channels, ~8 MB per half hour at a 0.5 s flush), so every ``split_interval_s`` (default
+10 min) the writer thread finishes the file at a flush boundary (summary, footer, fsync) and
+goes on in the next one: ``run.mcap``, ``run.part0002.mcap``, ``run.part0003.mcap``... Every
+part is a complete MCAP file with its own summary and the recording metadata (the same
+``recording_id``, its ``part`` number). Readers here
 (:func:`read_recording` and all built on it) read the whole set when given its first file or
 its directory.
 
 Backlog: at most ``max_backlog_bytes`` (default 4 MB: about 3.5 s of a 1 kHz session) of
 received samples wait for the writer thread; further ones are dropped, counted
-(``dropped``) and marked in the file by a gap marker with ``reason: "dropped"``.
+(``dropped``) and marked in the file by a gap marker with ``reason: "dropped"``. The budget is
+small on purpose: the allocator keeps a drained backlog's high water as RSS (measured: a 40 MB
+backlog left +35 MB after it drained, and ``malloc_trim`` did not give it back: pymalloc arenas
+stay pinned by the objects allocated among the samples).
 
 Times: ``log_time`` is the recorder's receive time, ``publish_time`` the sample's Zenoh
 timestamp when it carries one (else the receive time); both ns since the UNIX epoch.
@@ -48,8 +52,6 @@ timestamp when it carries one (else the receive time); both ns since the UNIX ep
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import datetime as dt
 import json
 import math
@@ -98,7 +100,6 @@ DEFAULT_MAX_BACKLOG_BYTES = 4_000_000  # about 3.5 s of the 2.25 kHz of a 1 kHz 
 # What one pending sample costs beside its payload (the tuple, its key and encoding strings, two
 # ints, the deque slot; measured with tracemalloc: ~340 B on CPython 3.11).
 BACKLOG_ITEM_OVERHEAD_BYTES = 360
-TRIM_AFTER_BACKLOG_BYTES = 1_000_000  # give freed heap back to the OS after a backlog this large drained
 PART_SUFFIX = ".part"  # run.mcap, run.part0002.mcap, run.part0003.mcap, ...
 
 _LIVELINESS_SCHEMA = {
@@ -213,7 +214,7 @@ class SessionRecorder:
     ``gap_threshold_s``: a silence of the control streams longer than this is marked as a gap
     (0: no silence markers; liveliness gaps are always marked). ``split_interval_s``: start a
     new part file (:func:`part_path`) at the first flush this long (s) after the part began
-    (None: one file, whose chunk indexes then grow ~10 MB per half hour); at least
+    (None: one file, whose chunk indexes then grow ~8 MB per half hour); at least
     ``flush_interval_s``. ``max_backlog_bytes``: the most received data (payloads plus
     ``BACKLOG_ITEM_OVERHEAD_BYTES`` each) waiting for the writer thread; beyond it samples are
     dropped, counted and marked. ``clock``: the monotonic clock that schedules flushes, fsyncs
@@ -277,7 +278,6 @@ class SessionRecorder:
         self._backlog_lock = threading.Lock()
         self._pending_bytes = 0  # sizes of what is in _pending (under _backlog_lock)
         self.backlog_high_water_bytes = 0
-        self._peak_since_trim = 0  # the backlog's high water since the heap was last trimmed
         self._unmarked_drops: tuple[int, int, int] | None = None  # (count, first ns, last ns), under the lock
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -435,9 +435,8 @@ class SessionRecorder:
                 self._unmarked_drops = (count + 1, first_ns, log_ns)
                 return
             self._pending_bytes += size
-            if self._pending_bytes > self._peak_since_trim:
-                self._peak_since_trim = self._pending_bytes
-                self.backlog_high_water_bytes = max(self.backlog_high_water_bytes, self._pending_bytes)
+            if self._pending_bytes > self.backlog_high_water_bytes:
+                self.backlog_high_water_bytes = self._pending_bytes
             self._pending.append((kind, key, payload, log_ns, publish_ns, encoding, size))
 
     def _on_sample(self, sample) -> None:
@@ -535,12 +534,10 @@ class SessionRecorder:
         pending = self._pending
         control_keys = self._control_keys
         lock = self._backlog_lock
-        drained = False
         while pending:
             kind, key, payload, log_ns, publish_ns, encoding, size = pending.popleft()
             with lock:
                 self._pending_bytes -= size
-            drained = True
             channel_id = self._channels.get(key)
             if channel_id is None:
                 channel_id = self._register_channel(kind, key, encoding)
@@ -551,9 +548,6 @@ class SessionRecorder:
             self._add(channel_id, key, payload, log_ns, publish_ns)
             if self._foxglove is not None:
                 derive_foxglove(self._foxglove, kind, key, payload, log_ns)
-        if drained and self._peak_since_trim >= TRIM_AFTER_BACKLOG_BYTES:
-            self._peak_since_trim = 0
-            _return_freed_memory()
 
     def _mark_drops(self) -> None:
         """A gap marker for the samples dropped since the last one (the backlog was full), if any."""
@@ -647,25 +641,6 @@ def derive_foxglove(channels: FoxgloveChannels, kind: str, key: str, payload: by
         channels.add_sample(key, payload, log_ns)
     elif kind == KIND_STATUS:
         channels.add_status(payload, log_ns)
-
-
-def _malloc_trim():
-    """glibc's ``malloc_trim`` (None elsewhere): gives the heap's free pages back to the OS."""
-    name = ctypes.util.find_library("c")
-    try:
-        return ctypes.CDLL(name).malloc_trim if name else None
-    except (OSError, AttributeError):
-        return None
-
-
-_MALLOC_TRIM = _malloc_trim()
-
-
-def _return_freed_memory() -> None:
-    """After a large backlog drained: the allocator keeps the pages it freed (measured: a drained
-    500 000-sample backlog left 125 MB of RSS; ``malloc_trim(0)`` gave it back)."""
-    if _MALLOC_TRIM is not None:
-        _MALLOC_TRIM(0)
 
 
 def _fsync_directory(directory: Path) -> None:
