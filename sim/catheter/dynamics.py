@@ -257,6 +257,7 @@ class RodDynamicState:
     aux (n, S, 3, 4): [v, u, q, w] at every evaluation point (S stages per interval).
     history (n, S, 3, 4): the BDF-alpha history x_h for the *next* step.
     base_wrench (6,) and previous_base_wrench (6,): shooting unknowns now and one step ago.
+    iterations: the step's single-shooting passes, or its multiple-shooting evaluations of the nodes.
     """
 
     time_s: float

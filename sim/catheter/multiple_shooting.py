@@ -37,6 +37,11 @@ FD_RELATIVE_STEP = 1e-7
 MAX_ITERATIONS = 12  # Newton iterations; a step that needs more is a snap the caller retries in substeps
 SLOW_CONVERGENCE = 0.2  # a residual that falls by less than this factor in an iteration refreshes the blocks
 MAX_BACKTRACKS = 4
+# The perturbed copies go through the transition in chunks of this many rows: OpenBLAS runs a matmul
+# of more than 2^18 multiply-adds (here (rows, 6) @ (6, 111)) on several threads, which on a 2-core
+# machine shared with the control loops cost more than they give (the blocks at 40 nodes: 8-15 ms
+# threaded against 1.7 ms on one thread, and the spinning threads slow the calls after them).
+FD_CHUNK_ROWS = 256
 # an update that the last iteration's reduction takes below the tolerances by this factor is the last:
 # the nodes are moved without another evaluation of the transition
 LINEARIZED_BELOW = 0.5
@@ -121,7 +126,11 @@ class MultipleShootingStep:
         steps = self._steps[_NOT_POSITION] * (1.0 + np.abs(nodes[:-1].reshape(n, size)[:, _NOT_POSITION])
                                                / self.scale.reshape(size)[_NOT_POSITION])  # (N, 21)
         rows[:, np.arange(1, moved + 1), _NOT_POSITION] += steps
-        mapped, _ = self.transition(rows.reshape(n * (moved + 1), 3, 8), self._fd_constants)
+        rows = rows.reshape(n * (moved + 1), 3, 8)
+        mapped = np.empty_like(rows)
+        for start in range(0, rows.shape[0], FD_CHUNK_ROWS):
+            chunk = slice(start, start + FD_CHUNK_ROWS)
+            mapped[chunk] = self.transition(rows[chunk], self._fd_constants[chunk])[0]
         mapped = mapped.reshape(n, moved + 1, size)
         out = np.zeros((n, size, size))
         out[:, :, _NOT_POSITION] = ((mapped[:, 1:] - mapped[:, :1]) / steps[:, :, None]).transpose(0, 2, 1)
