@@ -6,10 +6,12 @@ streams, realistic payloads and channels. Receive times come from a fake wall cl
 fsync and splits from a fake monotonic clock, so 30 minutes of chunks (3600 at the 0.5 s flush of
 the durability policy) pass in seconds. What grows with time in the recorder is per chunk and per
 channel in it (the ``mcap`` Writer's chunk indexes, kept for the summary), not per sample, so each
-0.5 s chunk holds a thinned sample of the session: every raw stream a real chunk holds, a few
-messages each. The Foxglove channels are off here (deriving them costs ~5 ms of scene per chunk,
-20 s for the half hour); they add ~17 channels to each chunk and so about 2.3x the per-chunk
-growth measured here (docs/recording.md, "Memory"), which the split bounds the same way.
+0.5 s chunk holds a thinned sample of the session: every raw stream a real chunk holds, one
+message each. The Foxglove channels are off here (deriving them costs ~5 ms of scene per chunk,
+20 s for the half hour); they add 17 channels (23 in a chunk on average) and so about 2.3x the
+per-chunk growth measured here (docs/recording.md, "Long recordings"), which the split bounds the
+same way. ``python -m tests.observe.test_recorder_memory 30`` measures the RSS at the full rate
+with them (~4 min).
 """
 
 from __future__ import annotations
@@ -256,3 +258,72 @@ def test_a_stalled_writer_holds_at_most_its_byte_budget_then_drops_counts_and_ma
     dropped_markers = [g for g in markers if g["reason"] == "dropped"]
     assert sum(g["dropped"] for g in dropped_markers) == recorder.dropped
     assert all(g["start_ns"] <= g["end_ns"] for g in dropped_markers)
+
+
+def full_rate_chunk(i: int) -> list[tuple[str, bytes]]:
+    """Chunk ``i`` at the session's full rate (~1150 samples: 2.3 kHz), for the RSS measurement below."""
+    sid = "5f3c9a0e21b7d4c8"
+    base = chunk_samples(i)
+    slow = {key.rsplit("/", 1)[-1]: (key, payload) for key, payload in base}
+    out = list(base)
+    for k in range(1, 500):
+        q, seq = Joints(120.0 + k * 0.01, 15.0, -8.0), i * 500 + k
+        out += [(f"telecath/{SESSION}/master/command", encode(MasterCommand(
+                    session_id=sid, seq=seq, t_send=seq * 1e-3, setpoint=q, engaged=True))),
+                (f"telecath/{SESSION}/follower/feedback", encode(Feedback(
+                    session_id=sid, seq=seq, t_send=seq * 1e-3, force=Forces(0.5, 1.0, 2.0), measured=q,
+                    command_seq=seq, mode=Mode.ENGAGED)))]
+        if k % 10 == 0:
+            out += [(f"telecath/{SESSION}/{site}/heartbeat", encode(Heartbeat(
+                site=site, session_id=sid, seq=seq, t_send=seq * 1e-3, echo_t_send=seq * 1e-3 - 0.1)))
+                for site in ("master", "follower")]
+        out += [slow[stream] for stream, every in (("state", 20), ("shape", 33), ("tip", 40)) if k % every == 0]
+    return out
+
+
+def measure_rss(minutes: float, split_minutes: float | None, directory: str) -> dict:
+    """RSS (MB) of this process while a recorder (Foxglove channels on, fsync as the default) takes ``minutes``
+    of a full-rate session through its sample callback, with fake clocks: the figure of issue 13 item 9."""
+    import os
+    import tempfile
+
+    def rss_mb() -> float:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+
+    clocks = Clocks()
+    recording.time = types.SimpleNamespace(time_ns=clocks.time_ns, monotonic=time.monotonic, time=time.time,
+                                           sleep=time.sleep)
+    split = {} if split_minutes is None else {"split_interval_s": split_minutes * 60 or None}
+    out = tempfile.mkdtemp(dir=directory)
+    recorder = SessionRecorder(FakeZenoh(), SESSION, f"{out}/run.mcap", status_interval_s=0, clock=clocks, **split)
+    recorder.start()
+    pool = [full_rate_chunk(i) for i in range(16)]
+    per_minute, fed = [], 0
+    for i in range(int(minutes * 120)):
+        samples = pool[i % 16]
+        for key, payload in samples:
+            clocks.wall_ns += int(FLUSH_S * 1e9) // len(samples)
+            if key.endswith("/status"):
+                _enqueue_status(recorder, key, payload, clocks.wall_ns)
+            else:
+                recorder._on_sample(FakeSample(key, payload))
+        fed += len(samples)
+        clocks.monotonic_s += FLUSH_S
+        assert recorder.flush(60.0)
+        if i % 120 == 0:
+            per_minute.append(round(rss_mb(), 1))
+    per_minute.append(round(rss_mb(), 1))
+    recorder.close()
+    return {"minutes": minutes, "samples": fed, "rate_hz": round(fed / (minutes * 60)), "dropped": recorder.dropped,
+            "parts": len(getattr(recorder, "parts", [None])), "rss_mb_per_minute": per_minute,
+            "growth_after_warm_up_mb": round(max(per_minute[1:]) - per_minute[1], 1)}
+
+
+if __name__ == "__main__":  # python -m tests.observe.test_recorder_memory [MINUTES [SPLIT_MINUTES]] (~4 min)
+    import sys
+    import tempfile
+
+    args = sys.argv[1:]
+    print(json.dumps(measure_rss(float(args[0]) if args else 30.0, float(args[1]) if len(args) > 1 else None,
+                                 tempfile.gettempdir())))
