@@ -12,7 +12,6 @@ import time
 
 import pytest
 
-from follower_site.safety import SafetyConfig
 from telecath.core.status import FollowerSummary, load_summary
 from tests.conftest import SiteProcess
 from tests.faults._support import (
@@ -34,7 +33,6 @@ from transport.session import TransportConfig, open_session
 
 pytestmark = pytest.mark.integration
 
-MAX_ENGAGE_JUMP = SafetyConfig().max_engage_jump.as_tuple()
 PARTITION_S = 1.0  # short of Zenoh's 10 s lease: the links survive, nothing is re-established
 
 
@@ -104,10 +102,11 @@ def test_a_partition_holds_the_follower_within_the_watchdog_and_after_the_heal_i
     measured, setpoint = (engage.measured.T_mm, engage.measured.R_deg, engage.measured.B_deg), \
         (engage.setpoint.T_mm, engage.setpoint.R_deg, engage.setpoint.B_deg)
     assert within(measured, at, ENCODER_COUNT), (engage, at)  # it stood still in HOLD
-    # the engage was indexed where it held; a congested router can drop the first engaging commands, and
-    # the first one through is then as far on as the hand moved meanwhile (0.3-0.4 mm seen beside two busy
-    # loops), which the gate's max_engage_jump allows (docs/faults.md)
-    assert within(setpoint, at, MAX_ENGAGE_JUMP), (engage, at)
+    # no jump on resume: the engage servoed exactly where the follower stood, so within a count of where it
+    # held. (A congested router can drop the first engaging commands; the first one through is then as far
+    # on as the hand moved meanwhile, 0.3-0.4 mm seen beside two busy loops: the follower keeps that as the
+    # epoch's engage offset and the master re-indexes by it, docs/protocol.md "An engage never steps".)
+    assert setpoint == measured and within(setpoint, at, ENCODER_COUNT), (engage, at)
     assert healed.bound_session_id == engaged.bound_session_id and healed.engage_epoch == resumed.engage_epoch
     # what the router held back arrived after the heal, and was refused as stale
     assert healed.dropped.get("stale", 0) > 0, healed.dropped

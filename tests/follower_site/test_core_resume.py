@@ -120,6 +120,7 @@ def assert_reindexed(pair: Pair, epoch: int, lost_seqs: list[int]) -> None:
     setpoint, servo = pair.applied[-1]
     assert setpoint == servo  # the master's frame is the follower's again: setpoints pass unchanged
     assert pair.master.alarms == [] and pair.master.mode == MasterMode.ENGAGED
+    assert set(pair.follower.gate.drops) <= {"not_engaged"}, pair.follower.gate.drops  # the switch drops nothing
 
 
 @pytest.mark.parametrize("lose", [5, 30])
