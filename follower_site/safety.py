@@ -135,10 +135,11 @@ class CommandGate:
 
     def follower_setpoint(self, cmd: MasterCommand) -> Joints:
         """The command's setpoint in the follower's frame: less the engage offset, unless the command
-        is re-indexed for this engage."""
+        is re-indexed for this engage; kept in the joint limits (it stops at an edge, as the master's
+        setpoints do: one within range as sent is never dropped for the follower's own shift)."""
         if self.engage_offset is None or cmd.engage_seq == self.engage_seq:
             return cmd.setpoint
-        return cmd.setpoint - self.engage_offset
+        return self.config.limits.clamp(cmd.setpoint - self.engage_offset)
 
     def _binding(self, cmd: MasterCommand, mode: Mode, master_alive: Callable[[str], bool]) -> str | None:
         """Why a command of a session other than the bound one may not bind it (None: it may)."""
@@ -169,8 +170,7 @@ class CommandGate:
         cfg = self.config
         engaging = cmd.engaged and (new_session or cmd.engage_epoch != self.engage_epoch
                                     or mode in (Mode.IDLE, Mode.CLUTCH))
-        setpoint = cmd.setpoint if engaging else self.follower_setpoint(cmd)
-        if cfg.limits.position_violation(setpoint) is not None:
+        if cfg.limits.position_violation(cmd.setpoint) is not None:
             return "out_of_range"
         if cfg.limits.speed_violation(cmd.velocity) is not None:
             return "over_speed"
@@ -181,7 +181,7 @@ class CommandGate:
                 return "other_follower"
             if _exceeds(cmd.setpoint - measured, cfg.max_engage_jump):
                 return "jump"
-        elif cmd.engaged and self._implied_over_speed(setpoint, cmd.t_send):
+        elif cmd.engaged and self._implied_over_speed(self.follower_setpoint(cmd), cmd.t_send):
             return "over_speed"
         return engaging
 

@@ -425,13 +425,17 @@ def test_an_engage_on_a_later_command_servos_where_it_stands_and_follows_less_th
     assert d.at(0.003, cmd(10, 0.003, setpoint=Joints(0.03, 0, 0))).device.servo == Joints(0.03, 0, 0)
 
 
-def test_the_range_and_speed_checks_apply_to_the_setpoint_less_the_engage_offset():
+def test_a_setpoint_less_the_engage_offset_stops_at_the_joint_limits_and_is_speed_checked():
     d = Driver()
     d.at(0.0, cmd(1, 0.0, setpoint=Joints(0.5, 0, 0)))  # engaged at T = 0 (the lower limit), offset 0.5
-    out = d.at(0.001, cmd(2, 0.001, setpoint=Joints(0.4, 0, 0)))  # T = -0.1 for the follower
-    assert out.device.servo is None and d.core.gate.drops == {"out_of_range": 1}
+    out = d.at(0.001, cmd(2, 0.001, setpoint=Joints(0.4, 0, 0)))  # T = -0.1 for the follower: at the edge
+    assert out.device.servo == HERE and d.core.gate.drops == {}
     out = d.at(0.002, cmd(3, 0.002, setpoint=Joints(0.51, 0, 0)))
     assert out.device.servo.T_mm == pytest.approx(0.01)
+    out = d.at(0.003, cmd(4, 0.003, setpoint=Joints(0.51, 0, 0.5)))  # 0.5 deg in 1 ms: 500 deg/s
+    assert out.device.servo is None and d.core.gate.drops == {"over_speed": 1}
+    out = d.at(0.004, cmd(5, 0.004, setpoint=Joints(-0.1, 0, 0)))  # out of range as sent: refused
+    assert out.device.servo is None and d.core.gate.drops["out_of_range"] == 1
 
 
 def test_an_engage_at_the_followers_position_takes_no_offset_and_a_closed_loop_one_none_either():

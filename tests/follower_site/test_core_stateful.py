@@ -96,7 +96,8 @@ class FollowerCoreMachine(RuleBasedStateMachine):
         self.prev_servo: MasterCommand | None = None  # the command servoed last, in this ENGAGED stretch
         self.prev_servo_at: Joints | None = None  # ... and where it sent the device
         # an engage starts where the device is; the engaging setpoint's distance from there is taken off
-        # the epoch's setpoints (these masters never re-index: MasterCommand.engage_seq stays 0)
+        # the epoch's setpoints, kept in the limits (these masters never re-index: MasterCommand.engage_seq
+        # stays 0)
         self.engage_offset = Joints.ZERO
         self.event_seq = 0
         self.ticks = 0
@@ -170,7 +171,7 @@ class FollowerCoreMachine(RuleBasedStateMachine):
             return mode_before != Mode.ENGAGED or c.session_id != bound_before or c.engage_epoch != epoch_before
 
         def expected(c: MasterCommand) -> Joints:  # an engage servos where the device is, then it follows
-            return measured if engages(c) else c.setpoint - self.engage_offset
+            return measured if engages(c) else LIMITS.clamp(c.setpoint - self.engage_offset)
         candidates = {_key(c): c for c in commands if c.engaged and expected(c) == servo}
         if len(candidates) > 1:
             candidates = {k: c for k, c in candidates.items()
