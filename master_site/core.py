@@ -72,6 +72,8 @@ class MasterCoreConfig:
     rate_limit: bool = False  # limit the setpoint rate to what the follower accepts (mapping.FOLLOWER_SPEED)
     follower_limits: JointLimits = JointLimits()  # setpoints stay in this range (the follower's default limits)
     control: str = "open"  # open: joint setpoints; closed: tip targets too (docs/closed_loop.md)
+    # the largest engage offset a follower may report (its gate's max_engage_jump; follower_site.safety)
+    max_engage_offset: Joints = Joints(1.0, 2.0, 2.0)
     tip_space: mapping.TipSpace | None = None  # the design kinematics for control = "closed"
 
 
@@ -122,6 +124,7 @@ class MasterCore:
         self.setpoint = Joints.ZERO
         self.follower_id = ""  # the follower process the current engage was indexed against
         self.reindexed_for = 0  # the follower's engage (its engaging command's seq) the mapping is re-indexed for
+        self._offset_refused_for = 0  # the engage whose reported offset was past max_engage_offset (counted once)
         self.feedback: tuple[Feedback, float] | None = None  # the newest, whoever the follower is bound to
         self._reading = MasterReading(Joints.ZERO)
         self._last_tick_at: float | None = None
@@ -235,10 +238,17 @@ class MasterCore:
         engage's first commands were lost while the hand moved on), it follows our setpoints less that
         offset; move the mapping by it so our setpoints are the follower's, and say so in the commands."""
         fb = self.feedback[0] if self.feedback is not None else None
-        if (self._ours(fb) and fb.follower_id == self.follower_id and fb.engage_offset is not None
+        if not (self._ours(fb) and fb.follower_id == self.follower_id and fb.engage_offset is not None
                 and fb.engage_seq != self.reindexed_for):
-            self.mapping = mapping.reindex(self.mapping, fb.engage_offset)
-            self.reindexed_for = fb.engage_seq
+            return
+        limit = self.config.max_engage_offset.as_tuple()
+        if any(abs(v) > lim for v, lim in zip(fb.engage_offset.as_tuple(), limit)):
+            if fb.engage_seq != self._offset_refused_for:  # no follower's gate allows it: not ours to take
+                self.dropped["feedback:engage_offset"] += 1
+                self._offset_refused_for = fb.engage_seq
+            return
+        self.mapping = mapping.reindex(self.mapping, fb.engage_offset)
+        self.reindexed_for = fb.engage_seq
 
     def _at_rest(self) -> bool:
         """Out of IDLE or FOLLOWER_HOLD, an engage waits for feedback showing the follower standing

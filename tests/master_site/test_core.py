@@ -352,3 +352,13 @@ def test_a_new_epoch_starts_without_a_reindex():
     d.at(0.1, d.feedback(Joints(1.5, 0, 0), Mode.HOLD))
     out = d.at(0.61, d.feedback(Joints(1.5, 0, 0), Mode.HOLD, epoch=1))
     assert out.command.engage_epoch == 2 and out.command.engage_seq == 0 and out.command.setpoint == Joints(1.5, 0, 0)
+
+
+def test_an_engage_offset_past_the_followers_engage_jump_is_refused_and_counted_once():
+    d = Driver(scale=Joints(1.0, 1.0, 1.0))
+    d.engaged(Joints(50.0, 0, 0))
+    for t in (0.002, 0.003):
+        out = d.at(t, msgspec.structs.replace(d.feedback(Joints(50.0, 0, 0)), engage_seq=2,
+                                              engage_offset=Joints(40.0, 0, 0)))
+        assert out.command.setpoint == Joints(50.0, 0, 0) and out.command.engage_seq == 0
+    assert d.core.dropped == {"feedback:engage_offset": 1}
