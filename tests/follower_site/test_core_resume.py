@@ -16,7 +16,7 @@ from follower_site.device_io import follower_tick
 from follower_site.sim_device import LagFollowerDevice
 from master_site.core import MasterCore, MasterCoreConfig, MasterInbox, MasterMode, MasterReading
 from telecath.core.joints import Joints
-from telecath.core.messages import Mode
+from telecath.core.messages import Mode, decoder_for, encode
 
 DT = 0.001
 START = Joints(75.0, 10.0, 5.0)  # the follower, mid-range
@@ -28,8 +28,9 @@ EXACT = 1e-9  # float slack (mm, deg)
 @dataclass
 class Link:
     """One-way delay ``delay_s``; loses the first ``lose`` engaging commands of epoch ``lose_epoch`` and
-    everything sent while ``cut`` (a partition)."""
+    everything sent while ``cut`` (a partition). Messages cross it encoded, as on the wire."""
 
+    stream: str  # command | feedback
     delay_s: float
     lose: int = 0
     lose_epoch: int = 1
@@ -37,19 +38,19 @@ class Link:
     lost: list[int] = field(default_factory=list)  # seqs of the engaging commands lost
     _queue: list = field(default_factory=list)
 
-    def send(self, now: float, message, is_command: bool) -> None:
+    def send(self, now: float, message) -> None:
         if self.cut:
             return
-        if (is_command and message.engaged and message.engage_epoch == self.lose_epoch
+        if (self.stream == "command" and message.engaged and message.engage_epoch == self.lose_epoch
                 and len(self.lost) < self.lose):
             self.lost.append(message.seq)
             return
-        self._queue.append((now + self.delay_s, message))
+        self._queue.append((now + self.delay_s, encode(message)))
 
     def arrived(self, now: float) -> list:
-        due = [(m, t) for t, m in self._queue if t <= now + EXACT]
+        due = [m for t, m in self._queue if t <= now + EXACT]
         self._queue = [(t, m) for t, m in self._queue if t > now + EXACT]
-        return [(m, now) for m, _ in due]
+        return [(decoder_for(self.stream).decode(m), now) for m in due]
 
 
 class Pair:
@@ -59,8 +60,8 @@ class Pair:
         self.master = MasterCore("m1", MasterCoreConfig(auto_reengage_s=0.25))
         self.follower = FollowerCore(FollowerCoreConfig(), instance_id="f1")
         self.device = LagFollowerDevice(tau_s=0.005, initial=START)
-        self.commands = Link(delay_s, lose, lose_epoch)
-        self.feedback = Link(delay_s)
+        self.commands = Link("command", delay_s, lose, lose_epoch)
+        self.feedback = Link("feedback", delay_s)
         self.now = 0.0
         self.servos: list[tuple[float, Joints]] = []  # (t, servo) of each tick it servoed
         self.applied: list[tuple[Joints, Joints]] = []  # (command setpoint, servo) on ticks it applied one command
@@ -75,7 +76,7 @@ class Pair:
             now = self.now
             m = self.master.step(now, MasterInbox(self.feedback.arrived(now)),
                                  MasterReading(self.hand(now), HAND_VELOCITY, pedal=True))
-            self.commands.send(now, m.command, is_command=True)
+            self.commands.send(now, m.command)
             arrived = self.commands.arrived(now)
             out = follower_tick(self.follower, self.device, now, FollowerInbox(arrived))
             if out.device.servo is not None:
@@ -84,7 +85,7 @@ class Pair:
                     self.applied.append((out.accepted[0][0].setpoint, out.device.servo))
             if out.feedback.engage_offset is not None:
                 self.offsets_reported.append(out.feedback.engage_offset)
-            self.feedback.send(now, out.feedback, is_command=False)
+            self.feedback.send(now, out.feedback)
 
     def engage_of(self, epoch: int):
         return next(e for e in self.follower.engages if e.epoch == epoch)
