@@ -61,7 +61,9 @@ class RodStepper:
         self._gravity_world = frame.base_rotation(0.0) @ frame.gravity_in_rod_frame(0.0)
         self.wall = wall
         self.solver = solver  # None: the model's default (multiple shooting; sim.catheter.dynamics.SOLVERS)
-        self.model = CatheterDynamics(self.kinematics.params, dt=dt, nodes=nodes, solver=solver)
+        # the first try at dt is multiple shooting alone: single shooting seldom takes a step it cannot
+        # (never in the benchmark's snap-through) and its passes cost ~30 ms; the substeps keep it
+        self.model = CatheterDynamics(self.kinematics.params, dt=dt, nodes=nodes, solver=solver, fallback_iterations=0)
         self.nodes = nodes
         self._fine: dict[int, CatheterDynamics] = {}  # substep count -> the rod at dt / count (made when first needed)
         self._state = self.model.initial_state(self._loads(0.0, 0.0))

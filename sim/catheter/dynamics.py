@@ -309,12 +309,16 @@ class CatheterDynamics:
         tolerance: float = NEWTON_TOLERANCE * 100,
         linearize_below: float = DYNAMIC_LINEARIZE_BELOW,
         solver: str | None = None,
+        fallback_iterations: int = FALLBACK_ITERATIONS,
     ):
         _check_scheme(scheme)
         solver = solver or ("multiple" if scheme == "euler" else "single")
         if solver not in SOLVERS or (solver == "multiple" and scheme != "euler"):
             raise CatheterParameterError(f"solver: expected 'single', or 'multiple' with the euler scheme, got {solver!r}")
         self.solver = solver
+        if not isinstance(fallback_iterations, (int, np.integer)) or fallback_iterations < 0:
+            raise CatheterParameterError(f"fallback_iterations: must be an integer >= 0, got {fallback_iterations!r}")
+        self.fallback_iterations = int(fallback_iterations)  # single-shooting passes after multiple shooting fails
         if not isinstance(nodes, (int, np.integer)) or nodes < 2:
             raise CatheterParameterError(f"nodes: must be an integer >= 2, got {nodes!r}")
         self.params = params
@@ -415,8 +419,8 @@ class CatheterDynamics:
         ``tip_force``: an extra tip force solved implicitly with the step, ``tip_force(tips (k, 3, 8))
         -> (k, 3)`` N in the base frame from the tip states [p, R, n, m, q, w] (a wall in contact).
         ``solver`` "multiple" (the euler scheme's default) solves it by multiple shooting
-        (:mod:`sim.catheter.multiple_shooting`) with single shooting as its fallback; "single" by
-        single shooting alone.
+        (:mod:`sim.catheter.multiple_shooting`) with single shooting as its fallback
+        (``fallback_iterations`` passes; 0: none); "single" by single shooting alone.
         Raises RuntimeError when neither converges."""
         offsets, constants = self._offsets(loads, state.history, static=False)
         target = np.concatenate([loads.tip_force_n, loads.tip_moment_nm])
@@ -424,8 +428,10 @@ class CatheterDynamics:
             try:
                 nodes, aux, x, iterations = self._solve_nodes(state, offsets, constants, target, tip_force)
             except MultipleShootingError:
+                if self.fallback_iterations == 0:
+                    raise
                 nodes, aux, x, iterations = self._shoot(state, offsets, constants, target, tip_force,
-                                                        FALLBACK_ITERATIONS)
+                                                        self.fallback_iterations)
         else:
             nodes, aux, x, iterations = self._shoot(state, offsets, constants, target, tip_force)
         rates_now = self.c0 * aux + state.history

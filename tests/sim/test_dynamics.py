@@ -117,6 +117,7 @@ def test_converges_in_node_count():
         ({"scheme": "implicit"}, "scheme"),
         ({"solver": "collocation"}, "solver"),
         ({"solver": "multiple", "scheme": "heun"}, "solver"),
+        ({"fallback_iterations": -1}, "fallback_iterations"),
     ],
 )
 def test_invalid_settings_raise_clear_errors(kwargs, message):
@@ -169,3 +170,5 @@ def test_multiple_shooting_falls_back_to_single_shooting_when_it_does_not_conver
     monkeypatch.setattr(multiple_shooting, "MAX_ITERATIONS", 0)
     tips, _ = _bend_and_shake(CatheterDynamics(PARAMS, dt=0.005, nodes=10), steps=10)
     np.testing.assert_array_equal(tips, exact)
+    with pytest.raises(RuntimeError, match="multiple shooting"):  # without a fallback the step fails
+        _bend_and_shake(CatheterDynamics(PARAMS, dt=0.005, nodes=10, fallback_iterations=0), steps=1)
