@@ -318,6 +318,7 @@ class SessionRecorder:
 
     def start(self) -> "SessionRecorder":
         self.started_ns = time.time_ns()
+        self._zid = str(self.zenoh.zid())  # read once: later parts are opened by the writer thread
         try:
             self._open_part(1)
         except OSError as exc:
@@ -354,7 +355,7 @@ class SessionRecorder:
         self._writer.add_metadata(RECORDING_METADATA, {
             "session": self.session_name,
             "started_unix_ns": str(self.started_ns),
-            "zid": str(self.zenoh.zid()),
+            "zid": self._zid,
             "flush_interval_s": repr(self.flush_interval_s),
             "fsync_interval_s": "never" if self.fsync_interval_s is None else repr(self.fsync_interval_s),
             "gap_threshold_s": repr(self.gap_threshold_s),
