@@ -1,7 +1,7 @@
 """The live catheter model in the follower: the BDF-alpha rod stepped in real time against the vessel.
 
-* :class:`RodStepper` - one rod (``sim.catheter.dynamics``, Euler in s, 20 nodes, dt 5 ms:
-  200 Hz) with the vessel wall solved at its tip (:func:`sim.vessel.step_rod_in_vessel`); input
+* :class:`RodStepper` - one rod (``sim.catheter.dynamics``, Euler in s by multiple shooting, 20 nodes,
+  dt 5 ms: 200 Hz) with the vessel wall solved at its tip (:func:`sim.vessel.step_rod_in_vessel`); input
   the shaft's T, R (after the shaft transmission) and the tip angle (after the knob model),
   output a flat sample (:data:`SAMPLE_FIELDS` + the centerline nodes).
 * :class:`RodWorkerProcess` - the stepper in a spawned process (numpy holds the GIL on these

@@ -153,8 +153,8 @@ class VesselEnvironment:
 # --------------------------------------------------------------------------- the rod against the wall
 def step_rod_in_vessel(model, state, loads, wall: VesselWall, wall_z_m: float, wall_velocity_m_s: float):
     """One BDF-alpha step of ``model`` (:class:`sim.catheter.dynamics.CatheterDynamics`) from ``state``
-    with the wall's tip force solved implicitly: the shooting's tip condition is
-    n(L) = F_tip + F_wall(p(L), v(L)) at the new time, per shooting column, so contact needs no
+    with the wall's tip force solved implicitly: the tip condition of the model's solver (multiple or
+    single shooting) is n(L) = F_tip + F_wall(p(L), v(L)) at the new time, so contact needs no
     smaller time step. ``wall_z_m``: the wall in the rod's base frame (its z is the insertion axis);
     ``wall_velocity_m_s``: the wall's velocity relative to the base (minus the shaft's).
 

@@ -172,3 +172,14 @@ def test_multiple_shooting_falls_back_to_single_shooting_when_it_does_not_conver
     np.testing.assert_array_equal(tips, exact)
     with pytest.raises(RuntimeError, match="multiple shooting"):  # without a fallback the step fails
         _bend_and_shake(CatheterDynamics(PARAMS, dt=0.005, nodes=10, fallback_iterations=0), steps=1)
+
+
+def test_multiple_shooting_blocks_do_not_depend_on_their_chunking(monkeypatch):
+    """The finite-difference copies go through the transition in chunks (kept below OpenBLAS's
+    threading size); the chunk size changes nothing but the call count."""
+    import sim.catheter.multiple_shooting as multiple_shooting
+
+    whole, _ = _bend_and_shake(CatheterDynamics(PARAMS, dt=0.005, nodes=20), steps=10)
+    monkeypatch.setattr(multiple_shooting, "FD_CHUNK_ROWS", 7)
+    chunked, _ = _bend_and_shake(CatheterDynamics(PARAMS, dt=0.005, nodes=20), steps=10)
+    np.testing.assert_allclose(chunked, whole, rtol=0, atol=1e-12)
