@@ -16,10 +16,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from master_site.encoder import DEFAULT_WINDOW_S, EncoderFit
+from master_site.encoder import DEFAULT_WINDOW_S, EncoderEstimator
 from telecath.core.coupling import FORCE_SI, POSITION_SI
 from telecath.core.joints import Forces, Joints
 
+TRAVEL_SLACK = 0.75  # counts: how far the velocity's integral may run past the counts (master_site/encoder.py)
 PULLEY_RADIUS_M = 0.006  # capstan of the translation cord (assumed)
 MAXON_A32_STALL_NM = 0.153
 N20_150_STALL_NM = 0.127
@@ -63,6 +64,7 @@ KNOB = AxisParams(
     travel=(math.radians(-60.0), math.radians(60.0)), stop_stiffness=5.0, stop_damping=0.05,
 )
 MASTER_AXES: tuple[AxisParams, AxisParams, AxisParams] = (TRANSLATION, ROTATION, KNOB)
+MASTER_COUNT_SIZE = tuple(a.count / s for a, s in zip(MASTER_AXES, POSITION_SI))  # one count: mm, deg, deg
 
 
 def axis_step(p: AxisParams, extra_mass: float, q: float, qd: float, force: float, dt: float) -> tuple[float, float]:
@@ -91,9 +93,11 @@ def axis_step(p: AxisParams, extra_mass: float, q: float, qd: float, force: floa
 class HapticMasterDevice:
     """The simulated master device held by a simulated operator (``ImpedanceOperator``).
 
-    ``measured_js`` is quantized to encoder counts; ``measured_jv`` is the slope of the quantized
-    positions over the last ``velocity_window_s`` of simulated time (:class:`master_site.encoder.EncoderFit`,
-    the estimator the serial driver of the real handle uses).
+    ``measured_js`` is quantized to encoder counts; ``measured_jv`` is the master's estimate from the
+    counts' edges over the last ``velocity_window_s`` of simulated time
+    (:class:`master_site.encoder.EncoderEstimator`, the estimator the serial driver of the real handle
+    uses), kept consistent with the counts (its integral pulled back within ``TRAVEL_SLACK`` of the
+    count read): TDPA's master port books its energy with it, the follower's port with the counts sent.
     ``servo_jf`` clips each DOF to its motor's stall force/torque. Interface units out
     (mm, deg; N, mN·m in).
     """
@@ -108,7 +112,7 @@ class HapticMasterDevice:
         self._force = [0.0, 0.0, 0.0]
         self._t0: float | None = None
         self._t_last: float | None = None
-        self._velocity = EncoderFit(velocity_window_s)
+        self._velocity = EncoderEstimator([a.count for a in axes], velocity_window_s, travel_slack=TRAVEL_SLACK)
         self._max_substep = max_substep_s
         self._meas = self._quantized()
         self._vel = [0.0, 0.0, 0.0]
@@ -153,7 +157,7 @@ class HapticMasterDevice:
                                                     hand[i] + self._force[i], h)
         self.operator_force = hand
         self._meas = self._quantized()
-        self._vel = self._velocity.update(self.t, self._meas)
+        self._vel = self._velocity.update(self.t, self._counts())
 
     def close(self) -> None:
         pass
@@ -162,5 +166,8 @@ class HapticMasterDevice:
     def true_js(self) -> Joints:
         return Joints.of(q / s for q, s in zip(self._q, POSITION_SI))
 
+    def _counts(self) -> list[int]:
+        return [round(q / a.count) for q, a in zip(self._q, self.axes)]
+
     def _quantized(self) -> list[float]:
-        return [round(q / a.count) * a.count for q, a in zip(self._q, self.axes)]
+        return [c * a.count for c, a in zip(self._counts(), self.axes)]
