@@ -248,19 +248,26 @@ LINE_CASES = (  # (label, line (phi, up, down) s, handle)
     ("line, 1 tick late (phi 0.1 ms, up/down 0.2 ms)", (1e-4, 2e-4, 2e-4), "ideal"),
     ("line, 2 ticks late (phi 0.5 ms, up/down 0.6 ms)", (5e-4, 6e-4, 6e-4), "ideal"),
     ("in process, handle as raw encoder counts", None, "counts"),
-    ("in process, handle on the encoder line", None, "fit"),
+    ("in process, handle through the encoder estimator (the in-process scripted master)", None, "fit"),
+    ("line, 0 ticks late, handle through the encoder estimator", (5e-4, 2e-4, 2e-4), "fit"),
+    ("line, 1 tick late, handle through the encoder estimator", (1e-4, 2e-4, 2e-4), "fit"),
+    ("line, 2 ticks late, handle through the encoder estimator", (5e-4, 6e-4, 6e-4), "fit"),
 )
 
 
 def compare_line_model(seconds: float) -> int:
-    base = None
+    """Each case's tracking error, its ratio to the ideal in-process case and to the in-process case that
+    reads the same handle (the fair comparison: ``telecath demo`` in process reads the scripted handle
+    through the encoder estimator, as the serial driver reads the emulated board's counts)."""
+    base = {}
     for label, line, handle in LINE_CASES:
         rms = line_model(seconds, line, handle)
-        base = base or rms
+        if line is None:
+            base.setdefault(handle, rms)
+        same = base.get(handle, rms)
         print(json.dumps({"case": label, "tracking_error_rms": dict(zip(DOFS, rms)),
-                          "ratio": {k: round(v / b, 3) for k, v, b in zip(DOFS, rms, base)}}), flush=True)
-    return 0
-
+                          "ratio": {k: round(v / b, 3) for k, v, b in zip(DOFS, rms, base["ideal"])},
+                          "ratio_same_handle": {k: round(v / b, 3) for k, v, b in zip(DOFS, rms, same)}}), flush=True)
 
 
 def main() -> int:

@@ -1,7 +1,12 @@
-"""A simulated master: the handle follows a scripted operator motion; the pedal is pressed."""
+"""A simulated master: the handle follows a scripted operator motion, read through its encoders as
+the master reads the real handle; the pedal is pressed."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
+from master_site.encoder import EncoderEstimator
+from master_site.haptic_device import MASTER_COUNT_SIZE
 from sim.scripted import ScriptedMotion
 from telecath.core.joints import Forces, Joints
 
@@ -9,16 +14,25 @@ from telecath.core.joints import Forces, Joints
 class ScriptedMasterDevice:
     """Handle positions from a :class:`ScriptedMotion`; implements ``MasterDevice``.
 
+    The handle is read as its board reads it: encoder counts of ``count_size`` (per DOF, interface
+    units; the paper's handle by default) on the device's clock, through the master's estimator
+    (:class:`master_site.encoder.EncoderEstimator`, the serial driver's), so the in-process master
+    sees the handle that ``telecath demo --boards emulated`` sees over its board. ``count_size=None``:
+    an ideal sensor (the motion's own positions and velocities). The position read stays inside the
+    count, so a board that quantizes it again (the board emulator) sends the counts of the motion.
+
     ``pedal_released`` lists (start_s, end_s) windows, relative to the first update, in
     which the pedal is up (clutch). Rendered forces are recorded, not felt.
     """
 
-    def __init__(self, motion: ScriptedMotion, pedal_released: tuple[tuple[float, float], ...] = ()):
+    def __init__(self, motion: ScriptedMotion, pedal_released: tuple[tuple[float, float], ...] = (),
+                 count_size: Sequence[float] | None = MASTER_COUNT_SIZE):
         self.motion = motion
         self.pedal_released = pedal_released
+        self._encoder = EncoderEstimator(count_size) if count_size is not None else None
         self._t0: float | None = None
         self._t = 0.0
-        self._q, self._qd = motion(0.0)
+        self._q, self._qd = self._read(*motion(0.0))
         self.last_force = Forces.ZERO
 
     def measured_js(self) -> Joints:
@@ -37,7 +51,16 @@ class ScriptedMasterDevice:
         if self._t0 is None:
             self._t0 = now
         self._t = now - self._t0
-        self._q, self._qd = self.motion(self._t)
+        self._q, self._qd = self._read(*self.motion(self._t))
 
     def close(self) -> None:
         pass
+
+    def _read(self, q: Joints, qd: Joints) -> tuple[Joints, Joints]:
+        """The handle at (q, qd) as the master reads it at the device's time."""
+        encoder = self._encoder
+        if encoder is None:
+            return q, qd
+        counts = [round(v / c) for v, c in zip(q.as_tuple(), encoder.count_sizes)]
+        velocity = encoder.update(self._t, counts)
+        return Joints.of(encoder.position(self._t)), Joints.of(velocity)
