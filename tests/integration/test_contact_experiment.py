@@ -11,9 +11,9 @@ KEYS = ("verdict", "energy_min_j", "force_peak_n", "force_rms_n", "position_erro
 
 @pytest.mark.xfail(strict=False, reason="open (issue 15): with the simulated handle's velocity from the count edges, "
                    "kept consistent with its counts (master_site/encoder.py), 20 of 20 two-process runs were stable "
-                   "(3 of 10 oscillated with the 30 ms line); 2 of 20 missed the hold's force steadiness "
-                   "(force RMS 1.11 and 1.16 x the wall's, and the position error 0.56 mm in the second) after an "
-                   "early bounce on a loaded box (load 3-6); kept running so a fix shows here")
+                   "(late oscillation <= 0.003 mm; 3 of 10 oscillated with the 30 ms line) and 18 of 20 passed; "
+                   "2 of 20, at load 3-6, had an early bounce (0.2 mm) that put the hold's force RMS at 1.11 and "
+                   "1.16 x the wall's, one with the master's energy at -5e-5 J; kept running so a fix shows here")
 def test_tdpa_contact_without_delay_is_stable_passive_and_transparent(tmp_path):
     # 500 Hz and a lenient watchdog: this shared 2-core machine also runs other tests.
     proc = run_cli("experiment", "contact", "--coupling", "tdpa", "--duration", "9", "--json", "--rate", "500",
