@@ -4,13 +4,25 @@ from __future__ import annotations
 
 import argparse
 
+from telecath.cli.loop_flags import add_demo_loop_arguments, demo_loop_argv
 from telecath.core.errors import UserError
 from telecath.experiments import contact as _contact
 from telecath.experiments import paths as _paths
+from transport.flags import rate_from_args
+
+
+def _add_contact_arguments(parser: argparse.ArgumentParser) -> None:
+    _contact.add_contact_arguments(parser)
+    add_demo_loop_arguments(parser)  # the two site processes' loop timing, as on telecath demo
+
+
+def _run_contact(args: argparse.Namespace) -> int:
+    site_loop_argv = demo_loop_argv(args, rate_from_args(args))  # a bad value stops it before any site starts
+    return _contact.run_contact(args, site_loop_argv)
 
 
 EXPERIMENTS = {
-    "contact": (_contact.add_contact_arguments, _contact.run_contact,
+    "contact": (_add_contact_arguments, _run_contact,
                 "push the catheter into a simulated tissue wall and hold; report stability and transparency"),
     "paths": (_paths.add_arguments, _paths.run, "the paper's approaching and path-tracking tests, optionally swept over impairments"),
 }

@@ -95,7 +95,9 @@ def add_contact_arguments(parser: argparse.ArgumentParser) -> None:
     add_impairment_arguments(parser)
 
 
-def run_contact(args: argparse.Namespace) -> int:
+def run_contact(args: argparse.Namespace, site_loop_argv: dict[str, list[str]] | None = None) -> int:
+    """The experiment; ``site_loop_argv``: per site (``master``, ``follower``) the loop-timing flags its
+    process gets (none by default; not used with ``--lockstep``)."""
     session = session_from_args(args)
     rate = rate_from_args(args)
     profile = profile_from_args(args)
@@ -113,6 +115,7 @@ def run_contact(args: argparse.Namespace) -> int:
         raise UserError("--watchdog: must be > 0")
     jitter = max(spec.jitter_s for spec in profile.default.values())
     max_age = parse_duration(args.max_age, "--max-age") if args.max_age else watchdog + 6.0 * jitter
+    loop_argv = site_loop_argv or {"master": [], "follower": []}
     if args.lockstep:
         return _run_contact_lockstep(args, rate, profile, stiffness, wall, duration)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
@@ -123,17 +126,21 @@ def run_contact(args: argparse.Namespace) -> int:
         sites.start_follower("--follower-device", args.follower_device, "--wall", wall_kind,
                              *rod_argv, "--wall-stiffness", repr(stiffness), "--wall-position", repr(wall),
                              "--watchdog", f"{watchdog * 1e3:g}ms", "--max-age", f"{max_age * 1e3:g}ms",
-                             "--trace", str(log_dir / "follower.npz"), "--summary", str(log_dir / "follower.json"))
-        sites.start_master("--duration", str(duration), "--hand", "contact", "--contact-at", repr(wall),
+                             "--trace", str(log_dir / "follower.npz"), "--summary", str(log_dir / "follower.json"),
+                             *loop_argv["follower"])
+        sites.start_master(*loop_argv["master"], "--duration", str(duration), "--hand", "contact", "--contact-at", repr(wall),
                            "--coupling-tuning", args.follower_device,
                            "--trace", str(log_dir / "master.npz"), "--summary", str(log_dir / "master.json"))
         with stderr_progress() as progress:
             task = progress.add_task(f"contact, {args.coupling}", total=duration)
             sites.wait_master(duration, "contact", lambda elapsed: progress.update(task, completed=elapsed))
             progress.update(task, completed=duration)
+        loop_tuning = {name: (child.ready_event() or {}).get("loop")
+                       for name, child in (("master", sites.master), ("follower", sites.follower))}
     delay = {d: profile.default[d].delay_s for d in ("master_to_follower", "follower_to_master")}
     result = analyze_contact(log_dir, wall_mm=wall, delay_m2f_s=delay["master_to_follower"])
     result["mode"] = "processes"
+    result["loop_tuning"] = loop_tuning  # as each site reported it when ready
     follower_summary = load_summary(log_dir / "follower.json", FollowerSummary)
     if follower_summary is None:
         raise UserError(f"follower site left no readable summary in {log_dir}")

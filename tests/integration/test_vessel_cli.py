@@ -44,13 +44,23 @@ def test_contact_experiment_pushes_the_mechanism_into_the_vessel_through_both_si
 
 
 def test_contact_experiment_runs_the_live_rod_inside_the_follower_process(tmp_path):
-    """The live rod in its worker process: it ran beside the loop, its fallbacks counted in the tip status.
-    (Stability with the worker rod in two processes is not asserted: see docs/coupling.md.)"""
-    tip = _vessel_contact(tmp_path)["tip"]
+    """The live rod in its worker process: it ran beside the loop, its fallbacks counted in the tip status, and
+    tdpa held the contact with it. The demo's loop flags reach both site processes."""
+    result = _vessel_contact(tmp_path, "--no-gc-freeze", "--spin-us", "20")
+    assert result["verdict"] == "stable", result
+    for site in ("master", "follower"):
+        tuning = result["loop_tuning"][site]
+        assert (tuning["gc"], tuning["spin_us"]) == (False, 20.0), result["loop_tuning"]
+    tip = result["tip"]
     assert tip["rod_ticks"] > 0, tip
     assert tip["source"] in ("rod_model", "tip_map")
     assert tip["fallback_ticks"] + tip["rod_ticks"] > 1000, tip
     assert tip["rod_realtime_factor"] is not None and tip["rod_realtime_factor"] > 0.2, tip
+
+
+def test_contact_experiment_loop_flag_mistakes_are_one_line_errors_before_any_site_starts():
+    proc = run_cli("experiment", "contact", "--rt-io-priority", "3", timeout=30)
+    assert "--rt-io-priority: needs --rt-priority N" in _one_line_error(proc)
 
 
 @pytest.mark.parametrize("device, wall", [("lag", "vessel"), ("mechanism", "tissue")])
