@@ -25,6 +25,8 @@ from telecath.core.units import parse_duration
 
 FSYNC_NEVER = "never"
 DEFAULT_SPLIT_MINUTES = "10"
+DEFAULT_MAX_BACKLOG_MB = "4"
+MIN_MAX_BACKLOG_MB = 0.1
 from transport.flags import add_session_argument, session_from_args
 from transport.session import add_transport_arguments, open_session, transport_from_args
 
@@ -51,6 +53,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "which bounds the recorder's memory; each part is a complete MCAP file and telecath "
                              "replay FILE.mcap reads them all (0: one file, memory grows ~8 MB per half hour; "
                              f"default {DEFAULT_SPLIT_MINUTES})")
+    parser.add_argument("--max-backlog-mb", default=DEFAULT_MAX_BACKLOG_MB, metavar="MB",
+                        help="the most received data (MB) waiting for the writer; beyond it samples are dropped, "
+                             "counted and marked in the file (default 4: about 3.5 s of a 1 kHz session; raise it "
+                             "on a loaded box or a slow disk, at the cost of that much memory)")
     parser.add_argument("--status-interval", default="1s", metavar="DURATION",
                         help="record the sites' status snapshots this often (0: never; default 1s)")
     parser.add_argument("--compression", default="zstd", choices=("zstd", "lz4", "none"),
@@ -69,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--flush-interval: must be > 0, got {args.flush_interval!r}")
     fsync_interval = parse_fsync_interval(args.fsync_interval)
     split_interval = parse_split_minutes(args.split_minutes, flush_interval)
+    max_backlog_bytes = parse_max_backlog_mb(args.max_backlog_mb)
     gap_threshold = parse_duration(args.gap_threshold, "--gap-threshold")
     status_interval = parse_duration(args.status_interval, "--status-interval")
     if not args.out.endswith(".mcap"):
@@ -79,7 +86,8 @@ def run(args: argparse.Namespace) -> int:
         recorder = SessionRecorder(z, session, args.out, flush_interval_s=flush_interval,
                                    status_interval_s=status_interval, compression=args.compression,
                                    overwrite=args.force, fsync_interval_s=fsync_interval,
-                                   gap_threshold_s=gap_threshold, split_interval_s=split_interval)
+                                   gap_threshold_s=gap_threshold, split_interval_s=split_interval,
+                                   max_backlog_bytes=max_backlog_bytes)
         with stop_on_signals() as stop:
             recorder.start()
             started = time.monotonic()
@@ -130,6 +138,17 @@ def parse_split_minutes(text: str, flush_interval_s: float) -> float | None:
     if minutes * 60.0 < flush_interval_s:
         raise UserError(f"--split-minutes: {text!r} is shorter than --flush-interval ({flush_interval_s:g} s)")
     return minutes * 60.0
+
+
+def parse_max_backlog_mb(text: str) -> int:
+    """Bytes from ``--max-backlog-mb`` (MB, fractions allowed, at least MIN_MAX_BACKLOG_MB)."""
+    try:
+        megabytes = float(str(text).strip())
+    except ValueError:
+        megabytes = math.nan
+    if not (math.isfinite(megabytes) and megabytes >= MIN_MAX_BACKLOG_MB):
+        raise UserError(f"--max-backlog-mb: expected a number of MB >= {MIN_MAX_BACKLOG_MB:g}, got {text!r}")
+    return int(megabytes * 1e6)
 
 
 def require_endpoint(transport, what: str):

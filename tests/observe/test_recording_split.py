@@ -12,7 +12,7 @@ import zenoh
 from mcap.reader import make_reader
 
 from telecath.cli import main
-from telecath.cli.record import parse_split_minutes
+from telecath.cli.record import parse_max_backlog_mb, parse_split_minutes
 from telecath.core.errors import UserError
 from telecath.observe.recording import (
     KIND_FOXGLOVE,
@@ -228,6 +228,12 @@ def test_bad_split_values_are_one_line_errors(tmp_path, capsys, endpoint):
     assert main(["record", "--out", str(tmp_path / "a.mcap"), "--listen", endpoint, "--split-minutes", "0.001"]) == 2
     err = capsys.readouterr().err.strip()
     assert "--split-minutes" in err and "shorter than --flush-interval" in err and "\n" not in err
+    for bad in ("lots", "0", "0.01", "-4", "nan", "inf"):
+        assert main(["record", "--out", str(tmp_path / "a.mcap"), "--listen", endpoint,
+                     f"--max-backlog-mb={bad}"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("telecath: error: --max-backlog-mb: expected a number of MB >= 0.1") and "\n" not in err
+    assert parse_max_backlog_mb("4") == 4_000_000 and parse_max_backlog_mb(" 0.5 ") == 500_000
     assert not (tmp_path / "a.mcap").exists()
     for bad in (0.1, float("nan"), float("inf"), -5.0):
         with pytest.raises(UserError, match="split interval"):
