@@ -207,10 +207,10 @@ def line_model(seconds: float, line: tuple[float, float, float] | None, handle: 
     sweep, as the follower core counts it (the command minus the measured joints, every tick), in
     simulated time: in process (``line`` None) or over a line (phi, up, down in s). ``handle``: the
     master reads the sweep ideally (an ideal sensor), as raw encoder counts, or through the encoder
-    estimator (master_site/encoder.py, as the serial driver and the in-process scripted master do)."""
+    line (master_site/encoder.py EncoderFit, as the serial driver and the in-process scripted master do)."""
     from follower_site.mcu_sim import McuSim
     from follower_site.mechanism_device import MechanismConfig, MechanismFollowerDevice
-    from master_site.encoder import EncoderEstimator
+    from master_site.encoder import EncoderFit
     from master_site.serial_device import EXPECTED_COUNT_SIZE
     from sim.scripted import motion_by_name
     from telecath.core.joints import Joints
@@ -221,7 +221,7 @@ def line_model(seconds: float, line: tuple[float, float, float] | None, handle: 
     device = MechanismFollowerDevice(config, board or mcu)
     device.home(120.0)
     t0 = board.t0 if board is not None else mcu.t
-    start, sweep, fit = device.measured_js(), motion_by_name("sweep"), EncoderEstimator(EXPECTED_COUNT_SIZE)
+    start, sweep, fit = device.measured_js(), motion_by_name("sweep"), EncoderFit()
     errors = []
     for k in range(int(seconds * 1000)):
         now = t0 + k * 1e-3
@@ -233,7 +233,7 @@ def line_model(seconds: float, line: tuple[float, float, float] | None, handle: 
             counts = [round(v / c) for v, c in zip(q, EXPECTED_COUNT_SIZE)]
             q = [n * c for n, c in zip(counts, EXPECTED_COUNT_SIZE)]
             if handle == "fit":
-                fit.update(k * 1e-3, counts)
+                fit.update(k * 1e-3, q)
                 q = fit.position(k * 1e-3)
         setpoint = Joints.of(q) + start
         errors.append((setpoint - device.measured_js()).as_tuple())

@@ -1,5 +1,6 @@
-"""The handle's motion from quantized encoder counts, one estimator for every master device that
-reads encoders (the simulated handles, the serial driver of the real handle).
+"""The handle's motion from quantized encoder counts: :class:`EncoderEstimator` for the simulated
+haptic handle (inside the haptic loop), :class:`EncoderFit` (a 30 ms line) for the serial driver of
+the real handle and the in-process scripted master that models it (see EncoderFit for why).
 
 What a count sequence says exactly is when the handle crossed a count's edge: a count that changes
 between two samples crossed the boundary half-way between the two counts, between the two sample
@@ -36,6 +37,7 @@ from collections import deque
 from collections.abc import Sequence
 
 DEFAULT_WINDOW_S = 0.040
+LINE_WINDOW_S = 0.030  # EncoderFit's
 MAX_EDGE_AGE_S = 0.25  # older edges say nothing about the motion now (below 1 count per 0.25 s: at rest)
 MIN_EDGES = 3  # a quadratic's three points; with two, the line through them (the 1/T method)
 MIN_QUADRATIC_SPAN_S = 0.004  # edges closer together than this in time fit a line, not a curve
@@ -269,4 +271,65 @@ def _bounded_slope(fit: tuple[float, float, float, float] | None, edges: deque[t
     return max(-bound, min(bound, c1 + 2.0 * c2 * (t - t_ref)))
 
 
-__all__ = ["EncoderEstimator", "DEFAULT_WINDOW_S"]
+class EncoderFit:
+    """Per axis, the least-squares line through the positions of the last ``window_s`` (s): the serial
+    driver's reader (and the in-process scripted master's, which models the same handle). Its slope is
+    the velocity of the window's middle (15 ms of lag over 30 ms); over the host's uneven view of the
+    board's states it is quieter than :class:`EncoderEstimator` (whose bend gave the emulated demo
+    over_speed drops, and whose line alone tracked R and B worse: benchmarks/serial_latency.py --demo).
+
+    ``update(t, q)``: the encoder's time (s) and positions (one value per axis, any units); returns
+    the velocities (units/s). The oldest sample kept is the newest at or before the window's start,
+    so a reader that saw few samples (a host that saw no state for a while) still fits over the
+    whole window, not over its last two samples a tick apart."""
+
+    def __init__(self, window_s: float = LINE_WINDOW_S):
+        if not window_s > 0:
+            raise ValueError(f"window_s must be > 0, got {window_s!r}")
+        self.window_s = window_s
+        self._samples: deque[tuple[float, tuple[float, ...]]] = deque()
+        self._velocity: list[float] = []
+        self._line: tuple[float, list[float]] | None = None  # (t_mean, q_mean per axis)
+
+    def reset(self) -> None:
+        self._samples.clear()
+        self._velocity = []
+        self._line = None
+
+    @property
+    def newest_t(self) -> float | None:
+        return self._samples[-1][0] if self._samples else None
+
+    def update(self, t: float, q) -> list[float]:
+        samples = self._samples
+        if samples and t <= samples[-1][0]:
+            return self.velocity()  # no newer time: the same estimate
+        samples.append((t, tuple(q)))
+        while len(samples) > 2 and samples[1][0] <= t - self.window_s:
+            samples.popleft()
+        n = len(samples)
+        if n < 2:
+            self._velocity, self._line = [0.0] * len(samples[-1][1]), None
+            return self.velocity()
+        t_mean = sum(s[0] for s in samples) / n
+        dts = [s[0] - t_mean for s in samples]
+        spread = sum(d * d for d in dts)
+        q_mean = [sum(s[1][axis] for s in samples) / n for axis in range(len(samples[-1][1]))]
+        self._velocity = [sum(d * (s[1][axis] - m) for d, s in zip(dts, samples)) / spread
+                          for axis, m in enumerate(q_mean)]
+        self._line = (t_mean, q_mean)
+        return self.velocity()
+
+    def velocity(self) -> list[float]:
+        """The slopes (units/s); zeros before two samples."""
+        return list(self._velocity) if self._velocity else [0.0, 0.0, 0.0]
+
+    def position(self, t: float) -> list[float]:
+        """The fitted lines at time ``t`` (the newest sample as it is before two samples)."""
+        if self._line is None:
+            return list(self._samples[-1][1]) if self._samples else [0.0, 0.0, 0.0]
+        t_mean, q_mean = self._line
+        return [m + v * (t - t_mean) for m, v in zip(q_mean, self._velocity)]
+
+
+__all__ = ["EncoderEstimator", "EncoderFit", "DEFAULT_WINDOW_S", "LINE_WINDOW_S"]

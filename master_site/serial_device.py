@@ -2,14 +2,14 @@
 over a serial line (docs/serial.md); implements :class:`~master_site.device.MasterDevice`.
 
 Positions are the board's encoder counts × each axis's count size (read back at connect), through
-the master's encoder estimator (:class:`master_site.encoder.EncoderEstimator`, the simulated
-handles' too): per axis a fit through the times the counts changed, on the board's clock. Its
-slope is the velocity (a per-tick difference is one count per ms or nothing, which no low-pass
-makes a speed); the fit at the board time of the host's tick, inside the count read, is the
-position. So the handle is read where it is at the tick, between counts, and not where it was
-when its last state left the board: a state that reached the host a few ms late (a loaded host, USB
-frames delivering two states at once or none) does not make the next command jump, which the
-follower would drop as an implied over-speed. The fit is followed at most ``MAX_EXTRAPOLATION_S`` past the newest state. Forces go out as motor
+the master's encoder line (:class:`master_site.encoder.EncoderFit`, the in-process scripted
+master's too): per axis the least-squares line through the last 30 ms of the board's clock. Its
+slope is the velocity (a per-tick difference is one count per ms or nothing, which no low-pass makes
+a speed); the line at the board time of the host's tick is the position. So the handle is read where it is at
+the tick, between counts, and not where it was when its last state left the board: a state that
+reached the host a few ms late (a loaded host, USB frames delivering two states at once or none)
+does not make the next command jump, which the follower would drop as an implied over-speed. The
+line is followed at most ``MAX_EXTRAPOLATION_S`` past the newest state. Forces go out as motor
 duty, a fraction of each motor's torque limit.
 
 Safety: while the link is down or stale the pedal reads released, so the master core leaves
@@ -21,9 +21,9 @@ from __future__ import annotations
 
 import math
 
-from master_site.encoder import EncoderEstimator
-from master_site.haptic_device import MASTER_AXES, MASTER_COUNT_SIZE
-from telecath.core.coupling import FORCE_SI
+from master_site.encoder import EncoderFit
+from master_site.haptic_device import MASTER_AXES
+from telecath.core.coupling import FORCE_SI, POSITION_SI
 from telecath.core.errors import UserError
 from telecath.core.joints import Forces, Joints
 from telecath.core.status import SerialLinkStatus
@@ -35,17 +35,14 @@ FLAG = "--master-device"
 AXIS_NAMES = ("T", "R", "B")
 COUNT_SIZE_TOLERANCE = 1e-6
 CONFIG_READ_RETRIES = 3  # a read-back lost to a corrupted frame is asked again (the read changes nothing)
-# the estimator's window: longer than the simulated handle's 40 ms, as the host sees the board's states 1 to
-# 10 ms apart on a loaded machine (the newest only) and their edges are timed that loosely
-ESTIMATOR_WINDOW_S = 0.060
 MAX_EXTRAPOLATION_S = 0.020  # the encoder line is followed this far past the newest state, no further
 # what the host expects of the Mega (the paper's tab:motors, master columns; master_site/haptic_device.py)
-EXPECTED_COUNT_SIZE = MASTER_COUNT_SIZE  # mm, deg, deg per count
+EXPECTED_COUNT_SIZE = tuple(a.count / s for a, s in zip(MASTER_AXES, POSITION_SI))  # mm, deg, deg per count
 MOTOR_TORQUE_LIMIT = tuple(a.force_limit / s for a, s in zip(MASTER_AXES, FORCE_SI))  # N, mN·m, mN·m
 
 
 class SerialMasterDevice:
-    """The handle on its board; position and velocity from its encoder counts by :class:`EncoderEstimator`."""
+    """The handle on its board; position and velocity from its encoder counts by :class:`EncoderFit`."""
 
     def __init__(self, link: SerialLink, expected_count_size: tuple[float, ...] = EXPECTED_COUNT_SIZE):
         self.link = link
@@ -56,13 +53,13 @@ class SerialMasterDevice:
         self._state: MasterState | None = None
         self._clock = BoardClock()
         self._board_time = BoardTimeEstimate()
+        self._fit = EncoderFit()
         self._q = [0.0, 0.0, 0.0]
         self._v = [0.0, 0.0, 0.0]
         self._pedal = False
         self._healthy = False
         self.last_force = Forces.ZERO
         self.check_config()
-        self._fit = EncoderEstimator([a.count_size for a in self.axes], ESTIMATOR_WINDOW_S)
 
     def check_config(self) -> None:
         """Read every axis back; a board whose count sizes differ is a UserError."""
@@ -115,7 +112,7 @@ class SerialMasterDevice:
             self._state = state
             t_board = self._clock.seconds(state.board_time_us)
             self._board_time.observe(t_board, latest[1])
-            self._v = self._fit.update(t_board, state.counts)
+            self._v = self._fit.update(t_board, [c * a.count_size for c, a in zip(state.counts, self.axes)])
             self._pedal = bool(state.buttons & 1)
             if not self._pedal:
                 self._armed = True

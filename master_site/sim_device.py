@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from master_site.encoder import EncoderEstimator
+from master_site.encoder import INSIDE_COUNT, EncoderFit
 from master_site.haptic_device import MASTER_COUNT_SIZE
 from sim.scripted import ScriptedMotion
 from telecath.core.joints import Forces, Joints
@@ -15,8 +15,8 @@ class ScriptedMasterDevice:
     """Handle positions from a :class:`ScriptedMotion`; implements ``MasterDevice``.
 
     The handle is read as its board reads it: encoder counts of ``count_size`` (per DOF, interface
-    units; the paper's handle by default) on the device's clock, through the master's estimator
-    (:class:`master_site.encoder.EncoderEstimator`, the serial driver's), so the in-process master
+    units; the paper's handle by default) on the device's clock, through the serial driver's estimator
+    (:class:`master_site.encoder.EncoderFit`, inside the count read), so the in-process master
     sees the handle that ``telecath demo --boards emulated`` sees over its board. ``count_size=None``:
     an ideal sensor (the motion's own positions and velocities). The position read stays inside the
     count, so a board that quantizes it again (the board emulator) sends the counts of the motion.
@@ -29,7 +29,8 @@ class ScriptedMasterDevice:
                  count_size: Sequence[float] | None = MASTER_COUNT_SIZE):
         self.motion = motion
         self.pedal_released = pedal_released
-        self._encoder = EncoderEstimator(count_size) if count_size is not None else None
+        self._count_size = tuple(count_size) if count_size is not None else None
+        self._encoder = EncoderFit() if count_size is not None else None
         self._t0: float | None = None
         self._t = 0.0
         self._q, self._qd = self._read(*motion(0.0))
@@ -61,6 +62,9 @@ class ScriptedMasterDevice:
         encoder = self._encoder
         if encoder is None:
             return q, qd
-        counts = [round(v / c) for v, c in zip(q.as_tuple(), encoder.count_sizes)]
-        velocity = encoder.update(self._t, counts)
-        return Joints.of(encoder.position(self._t)), Joints.of(velocity)
+        sizes = self._count_size
+        counts = [round(v / c) for v, c in zip(q.as_tuple(), sizes)]
+        velocity = encoder.update(self._t, [n * c for n, c in zip(counts, sizes)])
+        read = [min(n + INSIDE_COUNT, max(n - INSIDE_COUNT, p / c)) * c
+                for p, n, c in zip(encoder.position(self._t), counts, sizes)]
+        return Joints.of(read), Joints.of(velocity)
