@@ -95,8 +95,8 @@ class HapticMasterDevice:
 
     ``measured_js`` is quantized to encoder counts; ``measured_jv`` is the master's estimate from the
     counts' edges over the last ``velocity_window_s`` of simulated time
-    (:class:`master_site.encoder.EncoderEstimator`, the estimator the serial driver of the real handle
-    uses), kept consistent with the counts (its integral pulled back within ``TRAVEL_SLACK`` of the
+    (:class:`master_site.encoder.EncoderEstimator`; the serial driver reads the real handle's counts with
+    the 30 ms line, :class:`master_site.encoder.EncoderFit`), kept consistent with the counts (its integral pulled back within ``TRAVEL_SLACK`` of the
     count read): TDPA's master port books its energy with it, the follower's port with the counts sent.
     ``servo_jf`` clips each DOF to its motor's stall force/torque. Interface units out
     (mm, deg; N, mN·m in).
