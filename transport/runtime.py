@@ -53,6 +53,16 @@ class SiteRuntime:
         self._token = self.zenoh.liveliness().declare_token(keys.liveliness_key(self.session_name, self.site,
                                                                               session_id))
 
+    def leave(self) -> None:
+        """Undeclare this run's liveliness token: the peer sees this site gone at once (a run that ended
+        on purpose), while the summary and trace are still being written."""
+        if self._token is not None:
+            token, self._token = self._token, None
+            try:
+                token.undeclare()
+            except Exception:
+                pass
+
     def send_heartbeat(self, session_id: str, now: float) -> None:
         self.heartbeat_pub.put(self.heartbeat.outgoing(session_id, now))
 
@@ -81,12 +91,12 @@ class SiteRuntime:
         query.reply(self._status_key, payload)
 
     def close(self) -> None:
-        for item in (self._queryable, self._token):
-            if item is not None:
-                try:
-                    item.undeclare()
-                except Exception:
-                    pass
+        self.leave()
+        if self._queryable is not None:
+            try:
+                self._queryable.undeclare()
+            except Exception:
+                pass
         self.link.close()
         self.zenoh.close()
 

@@ -310,6 +310,7 @@ def _run_site(args: argparse.Namespace, site: str, session: str, rate: float, du
                 print(f"telecath {site}: session {session!r}, {rate:g} Hz, impairment {profile.to_dict()}, "
                       f"loop {tuning.describe()}; Ctrl-C to stop", file=sys.stderr)
             node.run(stop, duration)
+        runtime.leave()  # the peer sees this site gone now, not on its watchdog while we write what follows
         summary = node.summary()
         haptic_setup.write_trace(args, node)
     finally:
