@@ -28,7 +28,8 @@ from transport.session import add_transport_arguments, open_session, transport_f
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("file", metavar="FILE.mcap", help="a recording from telecath record or an experiment")
+    parser.add_argument("file", metavar="FILE.mcap|DIR", help="a recording from telecath record or an experiment: its "
+                        "(first) file, which brings its later parts (run.part0002.mcap, ...), or the directory holding it")
     what = parser.add_mutually_exclusive_group()
     what.add_argument("--summary", action="store_true", help="print what the file holds (default)")
     what.add_argument("--publish", action="store_true", help="re-publish the recorded samples over Zenoh")
