@@ -1,12 +1,11 @@
-"""A simulated master: the handle follows a scripted operator motion, read through its encoders as
-the master reads the real handle; the pedal is pressed."""
+"""A simulated master: the handle follows a scripted operator motion (ideally, or read through its
+encoders as the master reads the real handle); the pedal is pressed."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
 from master_site.encoder import INSIDE_COUNT, EncoderFit
-from master_site.haptic_device import MASTER_COUNT_SIZE
 from sim.scripted import ScriptedMotion
 from telecath.core.joints import Forces, Joints
 
@@ -14,19 +13,21 @@ from telecath.core.joints import Forces, Joints
 class ScriptedMasterDevice:
     """Handle positions from a :class:`ScriptedMotion`; implements ``MasterDevice``.
 
-    The handle is read as its board reads it: encoder counts of ``count_size`` (per DOF, interface
-    units; the paper's handle by default) on the device's clock, through the serial driver's estimator
-    (:class:`master_site.encoder.EncoderFit`, inside the count read), so the in-process master
-    sees the handle that ``telecath demo --boards emulated`` sees over its board. ``count_size=None``:
-    an ideal sensor (the motion's own positions and velocities). The position read stays inside the
-    count, so a board that quantizes it again (the board emulator) sends the counts of the motion.
+    By default an ideal sensor: the motion's own positions and velocities (the operator of the demo,
+    the experiments and the tests). With ``count_size`` (per DOF, interface units; e.g.
+    ``MASTER_COUNT_SIZE``, the paper's handle) the handle is read as its board reads it: encoder counts
+    on the device's clock through the serial driver's estimator (:class:`master_site.encoder.EncoderFit`,
+    inside the count read), the handle ``telecath demo --boards emulated`` sees over its board. Its
+    position read stays inside the count, so a board that quantizes it again sends the motion's counts.
+    (Not the default: the estimator overshoots the sweep's step to 37.7 deg/s at its start past the
+    follower's 40 deg/s limit, a few over-speed drops that an ideal operator has no reason to cause.)
 
     ``pedal_released`` lists (start_s, end_s) windows, relative to the first update, in
     which the pedal is up (clutch). Rendered forces are recorded, not felt.
     """
 
     def __init__(self, motion: ScriptedMotion, pedal_released: tuple[tuple[float, float], ...] = (),
-                 count_size: Sequence[float] | None = MASTER_COUNT_SIZE):
+                 count_size: Sequence[float] | None = None):
         self.motion = motion
         self.pedal_released = pedal_released
         self._count_size = tuple(count_size) if count_size is not None else None

@@ -1,5 +1,5 @@
-"""The in-process scripted master reads its handle through encoder counts, as the board emulator's
-handle is read by the serial driver (``telecath demo --boards emulated``)."""
+"""The in-process scripted master reads its handle ideally, or (``count_size``) through encoder counts as
+the board emulator's handle is read by the serial driver (``telecath demo --boards emulated``)."""
 
 from master_site.haptic_device import MASTER_COUNT_SIZE
 from master_site.sim_device import ScriptedMasterDevice
@@ -8,7 +8,7 @@ from sim.scripted import motion_by_name
 
 def test_the_scripted_handle_is_read_inside_the_motions_counts_and_ideally_without_encoders():
     motion = motion_by_name("sweep")
-    device, ideal = ScriptedMasterDevice(motion), ScriptedMasterDevice(motion, count_size=None)
+    device, ideal = ScriptedMasterDevice(motion, count_size=MASTER_COUNT_SIZE), ScriptedMasterDevice(motion)
     worst, off_count = [0.0, 0.0, 0.0], 0
     for k in range(3000):
         device.update(k * 1e-3)
