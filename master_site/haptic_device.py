@@ -16,11 +16,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from master_site.encoder import DEFAULT_WINDOW_S, EncoderEstimator
+from master_site.encoder import DEFAULT_WINDOW_S, EncoderFit
 from telecath.core.coupling import FORCE_SI, POSITION_SI
 from telecath.core.joints import Forces, Joints
 
-TRAVEL_SLACK = 0.75  # counts: how far the velocity's integral may run past the counts (master_site/encoder.py)
 PULLEY_RADIUS_M = 0.006  # capstan of the translation cord (assumed)
 MAXON_A32_STALL_NM = 0.153
 N20_150_STALL_NM = 0.127
@@ -93,11 +92,9 @@ def axis_step(p: AxisParams, extra_mass: float, q: float, qd: float, force: floa
 class HapticMasterDevice:
     """The simulated master device held by a simulated operator (``ImpedanceOperator``).
 
-    ``measured_js`` is quantized to encoder counts; ``measured_jv`` is the master's estimate from the
-    counts' edges over the last ``velocity_window_s`` of simulated time
-    (:class:`master_site.encoder.EncoderEstimator`; the serial driver reads the real handle's counts with
-    the 30 ms line, :class:`master_site.encoder.EncoderFit`), kept consistent with the counts (its integral pulled back within ``TRAVEL_SLACK`` of the
-    count read): TDPA's master port books its energy with it, the follower's port with the counts sent.
+    ``measured_js`` is quantized to encoder counts; ``measured_jv`` is the slope of the quantized
+    positions over the last ``velocity_window_s`` of simulated time (:class:`master_site.encoder.EncoderFit`,
+    the estimator the serial driver of the real handle uses).
     ``servo_jf`` clips each DOF to its motor's stall force/torque. Interface units out
     (mm, deg; N, mN·m in).
     """
@@ -112,7 +109,7 @@ class HapticMasterDevice:
         self._force = [0.0, 0.0, 0.0]
         self._t0: float | None = None
         self._t_last: float | None = None
-        self._velocity = EncoderEstimator([a.count for a in axes], velocity_window_s, travel_slack=TRAVEL_SLACK)
+        self._velocity = EncoderFit(velocity_window_s)
         self._max_substep = max_substep_s
         self._meas = self._quantized()
         self._vel = [0.0, 0.0, 0.0]
@@ -157,7 +154,7 @@ class HapticMasterDevice:
                                                     hand[i] + self._force[i], h)
         self.operator_force = hand
         self._meas = self._quantized()
-        self._vel = self._velocity.update(self.t, self._counts())
+        self._vel = self._velocity.update(self.t, self._meas)
 
     def close(self) -> None:
         pass
@@ -166,8 +163,5 @@ class HapticMasterDevice:
     def true_js(self) -> Joints:
         return Joints.of(q / s for q, s in zip(self._q, POSITION_SI))
 
-    def _counts(self) -> list[int]:
-        return [round(q / a.count) for q, a in zip(self._q, self.axes)]
-
     def _quantized(self) -> list[float]:
-        return [c * a.count for c, a in zip(self._counts(), self.axes)]
+        return [round(q / a.count) * a.count for q, a in zip(self._q, self.axes)]

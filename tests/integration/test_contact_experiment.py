@@ -9,11 +9,10 @@ KEYS = ("verdict", "energy_min_j", "force_peak_n", "force_rms_n", "position_erro
         "free_space_error_mm", "force_tracking_ratio", "force_ripple_n")
 
 
-@pytest.mark.xfail(strict=False, reason="open (issue 15): with the simulated handle's velocity from the count edges, "
-                   "kept consistent with its counts (master_site/encoder.py), 20 of 20 two-process runs were stable "
-                   "(late oscillation <= 0.003 mm; 3 of 10 oscillated with the 30 ms line) and 18 of 20 passed; "
-                   "2 of 20, at load 3-6, had an early bounce (0.2 mm) that put the hold's force RMS at 1.11 and "
-                   "1.16 x the wall's, one with the master's energy at -5e-5 J; kept running so a fix shows here")
+@pytest.mark.xfail(strict=False, reason="open (issue 15): 3 of 10 two-process runs oscillate since the simulated "
+                   "handle's velocity is the 30 ms encoder fit (about 15 ms of lag in the haptic loop; 10 of 10 "
+                   "stable with the 40 Hz low-pass, which in turn tips the lockstep mechanism tdpa case over its "
+                   "0.1 mm bound); kept running so a fix shows here")
 def test_tdpa_contact_without_delay_is_stable_passive_and_transparent(tmp_path):
     # 500 Hz and a lenient watchdog: this shared 2-core machine also runs other tests.
     proc = run_cli("experiment", "contact", "--coupling", "tdpa", "--duration", "9", "--json", "--rate", "500",
