@@ -110,11 +110,13 @@ def test_demo_with_the_vessel_shows_felt_and_sensed_force_at_the_feeder(capsys):
     contact = summary["contact"]
     assert contact["status_samples"] > 5, contact
     peak = contact["feeder_at_peak"]
-    assert abs(peak["sensed_n"]) > 1.0, contact  # the load cell read the push into the wall
+    # the load cell read the push into the wall: past 3x the introducer's 0.1 N friction (the live rod, bent
+    # against the wall, pushes about 0.5 N at the feeder here; the stiffer tip map, when the rod falls back, ~1 N)
+    assert abs(peak["sensed_n"]) > 0.3, contact
     # the master felt it (direct coupling: the sensed force, a feedback delay later, so generous)
     assert peak["felt_n"] is not None and peak["felt_n"] * peak["sensed_n"] > 0, contact
     assert abs(peak["felt_n"]) > 0.3 * abs(peak["sensed_n"]), contact
-    assert contact["tip_contact_force_peak_n"] > 1.0, contact
+    assert contact["tip_contact_force_peak_n"] > 0.3, contact  # the live rod buckles at about 0.4 N here
     assert contact["tip_source"] in ("rod_model", "tip_map")
     demo._print_human(summary)  # the table shows the contact rows
     out = capsys.readouterr().out
