@@ -207,7 +207,7 @@ def line_model(seconds: float, line: tuple[float, float, float] | None, handle: 
     sweep, as the follower core counts it (the command minus the measured joints, every tick), in
     simulated time: in process (``line`` None) or over a line (phi, up, down in s). ``handle``: the
     master reads the sweep ideally (an ideal sensor), as raw encoder counts, or through the encoder
-    line (master_site/encoder.py EncoderFit, as the serial driver and the in-process scripted master do)."""
+    line (master_site/encoder.py EncoderFit, as the serial driver does)."""
     from follower_site.mcu_sim import McuSim
     from follower_site.mechanism_device import MechanismConfig, MechanismFollowerDevice
     from master_site.encoder import EncoderFit
@@ -248,7 +248,7 @@ LINE_CASES = (  # (label, line (phi, up, down) s, handle)
     ("line, 1 tick late (phi 0.1 ms, up/down 0.2 ms)", (1e-4, 2e-4, 2e-4), "ideal"),
     ("line, 2 ticks late (phi 0.5 ms, up/down 0.6 ms)", (5e-4, 6e-4, 6e-4), "ideal"),
     ("in process, handle as raw encoder counts", None, "counts"),
-    ("in process, handle through the encoder estimator (the in-process scripted master)", None, "fit"),
+    ("in process, handle through the encoder estimator", None, "fit"),
     ("line, 0 ticks late, handle through the encoder estimator", (5e-4, 2e-4, 2e-4), "fit"),
     ("line, 1 tick late, handle through the encoder estimator", (1e-4, 2e-4, 2e-4), "fit"),
     ("line, 2 ticks late, handle through the encoder estimator", (5e-4, 6e-4, 6e-4), "fit"),
@@ -257,8 +257,8 @@ LINE_CASES = (  # (label, line (phi, up, down) s, handle)
 
 def compare_line_model(seconds: float) -> int:
     """Each case's tracking error, its ratio to the ideal in-process case and to the in-process case that
-    reads the same handle (the fair comparison: ``telecath demo`` in process reads the scripted handle
-    through the encoder estimator, as the serial driver reads the emulated board's counts)."""
+    reads the same handle (the fair comparison: the serial driver reads the emulated board's counts through
+    the encoder estimator, while ``telecath demo`` in process reads the scripted handle ideally)."""
     base = {}
     for label, line, handle in LINE_CASES:
         rms = line_model(seconds, line, handle)

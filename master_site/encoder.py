@@ -13,7 +13,6 @@ from __future__ import annotations
 from collections import deque
 
 DEFAULT_WINDOW_S = 0.030
-INSIDE_COUNT = 0.5 - 1e-6  # counts: a position read inside the count quantizes back to it
 
 
 class EncoderFit:
@@ -73,4 +72,4 @@ class EncoderFit:
         return [m + v * (t - t_mean) for m, v in zip(q_mean, self._velocity)]
 
 
-__all__ = ["EncoderFit", "DEFAULT_WINDOW_S", "INSIDE_COUNT"]
+__all__ = ["EncoderFit", "DEFAULT_WINDOW_S"]

@@ -63,7 +63,6 @@ KNOB = AxisParams(
     travel=(math.radians(-60.0), math.radians(60.0)), stop_stiffness=5.0, stop_damping=0.05,
 )
 MASTER_AXES: tuple[AxisParams, AxisParams, AxisParams] = (TRANSLATION, ROTATION, KNOB)
-MASTER_COUNT_SIZE = tuple(a.count / s for a, s in zip(MASTER_AXES, POSITION_SI))  # one count: mm, deg, deg
 
 
 def axis_step(p: AxisParams, extra_mass: float, q: float, qd: float, force: float, dt: float) -> tuple[float, float]:

@@ -2,10 +2,10 @@
 over a serial line (docs/serial.md); implements :class:`~master_site.device.MasterDevice`.
 
 Positions are the board's encoder counts × each axis's count size (read back at connect), through
-the master's encoder line (:class:`master_site.encoder.EncoderFit`, the in-process scripted
-master's too): per axis the least-squares line through the last 30 ms of the board's clock. Its
-slope is the velocity (a per-tick difference is one count per ms or nothing, which no low-pass makes
-a speed); the line at the board time of the host's tick is the position. So the handle is read where it is at
+the master's encoder estimator (:class:`master_site.encoder.EncoderFit`, the simulated handle's
+too): per axis the least-squares line through the last 30 ms of the board's clock. Its slope is the
+velocity (a per-tick difference is one count per ms or nothing, which no low-pass makes a speed);
+the line at the board time of the host's tick is the position. So the handle is read where it is at
 the tick, between counts, and not where it was when its last state left the board: a state that
 reached the host a few ms late (a loaded host, USB frames delivering two states at once or none)
 does not make the next command jump, which the follower would drop as an implied over-speed. The
