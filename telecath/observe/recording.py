@@ -706,13 +706,11 @@ class Recording:
     def __iter__(self) -> Iterator[RecordedMessage]:
         info = self.info
         info.parts = [str(part) for part in self.parts]
-        complete = []
+        complete = True
         for part in self.parts:
-            complete.append(False)
-            for message in self._read_file(part, info.valid_bytes):
-                yield message
-            complete[-1] = self._footer_seen
-        info.complete = all(complete)
+            yield from self._read_file(part, info.valid_bytes)
+            complete = complete and self._footer_seen
+        info.complete = complete
 
     def _read_file(self, path: Path, bytes_before: int) -> Iterator[RecordedMessage]:
         """The messages of one file; adds what it finds to ``self.info``."""
