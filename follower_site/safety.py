@@ -20,7 +20,7 @@ from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from telecath.core.joints import JointLimits, Joints
+from telecath.core.joints import MAX_ENGAGE_JUMP, JointLimits, Joints
 from telecath.core.messages import PROTOCOL_VERSION, MasterCommand, Mode
 
 DROP_REASONS = (
@@ -49,7 +49,7 @@ class SafetyConfig:
     limits: JointLimits = JointLimits()
     watchdog_s: float = 0.100
     max_age_s: float = 0.100
-    max_engage_jump: Joints = Joints(1.0, 2.0, 2.0)
+    max_engage_jump: Joints = MAX_ENGAGE_JUMP
     speed_margin: float = 1.5  # implied setpoint rate may exceed max_speed by this factor (timing noise)
     min_rate_interval_s: float = 0.002  # below this t_send spacing, implied rates are not checked
 

@@ -31,7 +31,7 @@ import msgspec
 from master_site import mapping
 from master_site.haptics import MasterHaptics
 from telecath.core.coupling import DEFAULT_PARAMS, packet_to_wire
-from telecath.core.joints import Forces, JointLimits, Joints
+from telecath.core.joints import MAX_ENGAGE_JUMP, Forces, JointLimits, Joints
 from telecath.core.loop import elapsed_tick
 from telecath.core.machine import ModeHooks, ModeMachine, Transition
 from telecath.core.messages import Feedback, MasterCommand, Mode
@@ -72,8 +72,7 @@ class MasterCoreConfig:
     rate_limit: bool = False  # limit the setpoint rate to what the follower accepts (mapping.FOLLOWER_SPEED)
     follower_limits: JointLimits = JointLimits()  # setpoints stay in this range (the follower's default limits)
     control: str = "open"  # open: joint setpoints; closed: tip targets too (docs/closed_loop.md)
-    # the largest engage offset a follower may report (its gate's max_engage_jump; follower_site.safety)
-    max_engage_offset: Joints = Joints(1.0, 2.0, 2.0)
+    max_engage_offset: Joints = MAX_ENGAGE_JUMP  # the largest engage offset a follower may report
     tip_space: mapping.TipSpace | None = None  # the design kinematics for control = "closed"
 
 

@@ -69,6 +69,9 @@ class Forces(msgspec.Struct, array_like=True, frozen=True, forbid_unknown_fields
 
 Joints.ZERO = Joints(0.0, 0.0, 0.0)
 Forces.ZERO = Forces(0.0, 0.0, 0.0)
+# How far from where the follower stands an engaging command may be (mm, deg, deg): the follower's
+# gate refuses more (follower_site.safety), and the master takes no larger engage offset (master_site.core).
+MAX_ENGAGE_JUMP = Joints(1.0, 2.0, 2.0)
 
 
 class JointLimits(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
