@@ -54,11 +54,6 @@ class RodStepper:
         from sim.catheter.kinematics import CatheterKinematics
 
         self.kinematics = CatheterKinematics()
-        frame = self.kinematics.frame
-        self._last_rotation = self._last_loads = None
-        self._origin_cm = frame.base_origin_cm(0.0)
-        self._axis = frame.base_origin_cm(10.0) - self._origin_cm  # unit: 10 mm is 1 cm
-        self._gravity_world = frame.base_rotation(0.0) @ frame.gravity_in_rod_frame(0.0)
         self.wall = wall
         self.solver = solver  # None: the model's default (multiple shooting; sim.catheter.dynamics.SOLVERS)
         # the first try at dt is multiple shooting alone: single shooting seldom takes a step it cannot
@@ -103,28 +98,11 @@ class RodStepper:
         return self._fine[substeps]
 
     def _loads(self, rotation_deg: float, tip_angle_deg: float):
-        key = (rotation_deg, tip_angle_deg)
-        if self._last_loads is None or self._last_loads[0] != key:
-            from sim.catheter.params import RodLoads
+        from sim.catheter.params import RodLoads
 
-            params = self.kinematics.params
-            gravity = self._base_rotation(rotation_deg).T @ self._gravity_world
-            self._last_loads = key, RodLoads(tendon_tension_n=params.tension_for_tip_angle(math.radians(tip_angle_deg)),
-                                             gravity_m_s2=gravity)
-        return self._last_loads[1]
-
-    def _base_rotation(self, rotation_deg: float) -> np.ndarray:
-        """The frame's base rotation W (3, 3) at this roll, kept for the last roll (the frame validates
-        its vectors on every call: about 0.2 ms, three times a step)."""
-        if self._last_rotation is None or self._last_rotation[0] != rotation_deg:
-            self._last_rotation = rotation_deg, self.kinematics.frame.base_rotation(rotation_deg)
-        return self._last_rotation[1]
-
-    def _tip_pose(self, T_mm: float, R_deg: float) -> tuple[np.ndarray, np.ndarray]:
-        """The tip's world position (cm) and direction, as ``sim.catheter.kinematics.pose_from_rod``."""
-        w, s = self._base_rotation(R_deg), self._state
-        position = self._origin_cm + (0.1 * T_mm) * self._axis + 100.0 * (w @ s.tip_position)
-        return position, w @ s.tip_rotation[:, 2]
+        params, frame = self.kinematics.params, self.kinematics.frame
+        return RodLoads(tendon_tension_n=params.tension_for_tip_angle(math.radians(tip_angle_deg)),
+                        gravity_m_s2=frame.gravity_in_rod_frame(rotation_deg))
 
     def step(self, out: np.ndarray, T_mm: float, R_deg: float, tip_angle_deg: float, T_velocity_mm_s: float) -> None:
         """Advance dt with the base at (T, R), write the sample into ``out`` (sample_size,) from
@@ -133,6 +111,7 @@ class RodStepper:
         A step whose shooting does not converge at dt (the tip snapping loose from the wall's
         friction faster than one step) is taken again as :data:`SUBSTEPS` shorter steps; if that
         fails too the state is kept, ``failures`` counts it and RuntimeError says so."""
+        from sim.catheter.kinematics import pose_from_rod
         from sim.vessel import step_rod_in_vessel
 
         wall_z = self.rest_tip_z_m + (self.wall.position_mm - T_mm) * 1e-3
@@ -149,14 +128,14 @@ class RodStepper:
                 raise RuntimeError(f"rod step at T {T_mm:.2f} mm: {exc} (also in {SUBSTEPS[-1]} substeps)") from exc
             self.substeps += 1
         self._previous_aux, self._wall_z_m = before.aux, wall_z
-        s = self._state
+        s, frame = self._state, self.kinematics.frame
         out[_S["substeps"]], out[_S["failures"]] = self.substeps, self.failures
-        position_cm, direction = self._tip_pose(T_mm, R_deg)
+        pose = pose_from_rod(frame, T_mm, R_deg, s.tip_position, s.tip_rotation)
         out[_S["iterations"]] = s.iterations
         out[_S["sim_time_s"]] = s.time_s
-        out[_S["tip_x_cm"]:_S["tip_z_cm"] + 1] = position_cm
-        out[_S["dir_x"]:_S["dir_z"] + 1] = direction
-        out[_S["wall_fx_n"]:_S["wall_fz_n"] + 1] = self._base_rotation(R_deg) @ f_rod
+        out[_S["tip_x_cm"]:_S["tip_z_cm"] + 1] = pose.position_cm
+        out[_S["dir_x"]:_S["dir_z"] + 1] = pose.direction
+        out[_S["wall_fx_n"]:_S["wall_fz_n"] + 1] = frame.base_rotation(R_deg) @ f_rod
         out[_S["base_force_axial_n"]] = s.nodes[0, 2, 4]
         out[_S["base_torque_axial_mnm"]] = 1e3 * s.nodes[0, 2, 5]
         out[_S["tip_angle_deg"]], out[_S["T_mm"]], out[_S["R_deg"]] = tip_angle_deg, T_mm, R_deg

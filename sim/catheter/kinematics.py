@@ -64,24 +64,27 @@ class FollowerFrame:
             raise CatheterParameterError("bend_direction: must be perpendicular to insertion_axis")
         if not (math.isfinite(self.gravity_m_s2) and self.gravity_m_s2 >= 0):
             raise CatheterParameterError(f"gravity_m_s2: must be finite and >= 0, got {self.gravity_m_s2!r}")
+        # checked once here: the live rod asks for the base rotation three times a 5 ms step
+        object.__setattr__(self, "_axis", axis)
+        object.__setattr__(self, "_bend0", bend)
+        object.__setattr__(self, "_axis_x_bend0", np.cross(axis, bend))
+        object.__setattr__(self, "_origin", np.asarray(self.origin_cm, dtype=float))
+        object.__setattr__(self, "_gravity_world", -self.gravity_m_s2 * _unit("up", self.up))
 
     def base_rotation(self, rotation_deg: float) -> np.ndarray:
         """W (3, 3): rod base frame -> world for catheter roll ``rotation_deg``."""
-        axis = _unit("insertion_axis", self.insertion_axis)
-        bend0 = _unit("bend_direction", self.bend_direction)
         angle = math.radians(rotation_deg)
-        bend = bend0 * math.cos(angle) + np.cross(axis, bend0) * math.sin(angle)
-        return np.column_stack([bend, np.cross(axis, bend), axis])
+        cos, sin = math.cos(angle), math.sin(angle)
+        bend = self._bend0 * cos + self._axis_x_bend0 * sin
+        binormal = self._axis_x_bend0 * cos - self._bend0 * sin  # axis x bend
+        return np.column_stack([bend, binormal, self._axis])
 
     def base_origin_cm(self, translation_mm: float) -> np.ndarray:
-        return np.asarray(self.origin_cm, dtype=float) + translation_mm * MM_TO_CM * _unit(
-            "insertion_axis", self.insertion_axis
-        )
+        return self._origin + translation_mm * MM_TO_CM * self._axis
 
     def gravity_in_rod_frame(self, rotation_deg: float) -> np.ndarray:
         """Gravity acceleration (3,) m/s^2 in the rod base frame at roll ``rotation_deg``."""
-        gravity_world = -self.gravity_m_s2 * _unit("up", self.up)
-        return self.base_rotation(rotation_deg).T @ gravity_world
+        return self.base_rotation(rotation_deg).T @ self._gravity_world
 
 
 DEFAULT_FRAME = FollowerFrame()
