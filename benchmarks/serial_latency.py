@@ -75,7 +75,7 @@ def measure(link: SerialLink, seconds: float) -> tuple[np.ndarray, int]:
         while time.monotonic() < t_next:
             pass
         t = time.monotonic()
-        seq = link.send(FollowerSetpoint(zeros, zeros, zeros, grippers=0))
+        seq = link.send(FollowerSetpoint(zeros, zeros, zeros, grippers=0, planned_at_us=0))
         if seq is not None:
             sent.append((seq, t))
         t_next += 1e-3
@@ -158,10 +158,14 @@ def compare_demo(pairs: int, seconds: float, settings: list[str]) -> int:
 class _LineBoard:
     """McuSim behind a modelled serial line, in simulated time (no processes, no clocks): the board
     ticks ``phi_s`` after each host tick, a state takes ``up_s`` to the host, a setpoint ``down_s`` to
-    the board, which applies it at arrival. A FollowerMcu for the shipped MechanismFollowerDevice."""
+    the board, which applies it at arrival. A FollowerMcu for the shipped MechanismFollowerDevice.
+    ``stamped``: a setpoint carries the board time of the state it was planned on, and the board
+    starts it that far along its feed-forward, as the shipped driver and boards do (False: a
+    version-1 board, which applied it as if planned at arrival)."""
 
-    def __init__(self, mcu, phi_s: float, up_s: float, down_s: float):
+    def __init__(self, mcu, phi_s: float, up_s: float, down_s: float, stamped: bool = True):
         self.mcu, self.phi, self.up, self.down, self.now = mcu, phi_s, up_s, down_s, 0.0
+        self.stamped = stamped
         self.pending: list = []  # (arrival, method, args)
         self.states: list = []  # (delivery, reading, applied_seq)
         self._reading = mcu.read()
@@ -181,6 +185,9 @@ class _LineBoard:
                 break
             if arrival <= self._next_tick:
                 _, method, args = self.pending.pop(0)
+                if method == "set_targets":
+                    *args, planned_at = args
+                    args.append(self.mcu.t - planned_at if self.stamped else 0.0)
                 getattr(self.mcu, method)(*args)
             else:
                 self.mcu.step_to(self._next_tick + 1e-12)
@@ -193,7 +200,7 @@ class _LineBoard:
         return self._reading
 
     def set_targets(self, position, velocity, accel) -> None:
-        self.pending.append((self.now + self.down, "set_targets", (position, velocity, accel)))
+        self.pending.append((self.now + self.down, "set_targets", (position, velocity, accel, self._reading.t)))
 
     def set_grippers(self, cart_closed: bool, forward_closed: bool) -> None:
         self.pending.append((self.now + self.down, "set_grippers", (cart_closed, forward_closed)))
@@ -202,12 +209,13 @@ class _LineBoard:
         self.pending.append((self.now + self.down, "hold", ()))
 
 
-def line_model(seconds: float, line: tuple[float, float, float] | None, handle: str = "ideal") -> list[float]:
+def line_model(seconds: float, line: tuple[float, float, float] | None, handle: str = "ideal",
+               stamped: bool = True) -> list[float]:
     """Tracking error RMS (T mm, R deg, B deg) of the shipped mechanism device following the demo's
     sweep, as the follower core counts it (the command minus the measured joints, every tick), in
     simulated time: in process (``line`` None) or over a line (phi, up, down in s). ``handle``: the
     master reads the sweep ideally (an ideal sensor), as raw encoder counts, or through the encoder
-    line (master_site/encoder.py EncoderFit, as the serial driver does)."""
+    line (master_site/encoder.py EncoderFit, as the serial driver does). ``stamped``: see _LineBoard."""
     from follower_site.mcu_sim import McuSim
     from follower_site.mechanism_device import MechanismConfig, MechanismFollowerDevice
     from master_site.encoder import EncoderFit
@@ -217,7 +225,7 @@ def line_model(seconds: float, line: tuple[float, float, float] | None, handle: 
 
     config = MechanismConfig()
     mcu = McuSim(config.mcu_config())
-    board = _LineBoard(mcu, *line) if line is not None else None
+    board = _LineBoard(mcu, *line, stamped=stamped) if line is not None else None
     device = MechanismFollowerDevice(config, board or mcu)
     device.home(120.0)
     t0 = board.t0 if board is not None else mcu.t
@@ -242,16 +250,18 @@ def line_model(seconds: float, line: tuple[float, float, float] | None, handle: 
     return [round(float(v), 4) for v in np.sqrt(np.mean(np.square(errors), axis=0))]
 
 
-LINE_CASES = (  # (label, line (phi, up, down) s, handle)
-    ("in process, ideal handle", None, "ideal"),
-    ("line, 0 ticks late (phi 0.5 ms, up/down 0.2 ms)", (5e-4, 2e-4, 2e-4), "ideal"),
-    ("line, 1 tick late (phi 0.1 ms, up/down 0.2 ms)", (1e-4, 2e-4, 2e-4), "ideal"),
-    ("line, 2 ticks late (phi 0.5 ms, up/down 0.6 ms)", (5e-4, 6e-4, 6e-4), "ideal"),
-    ("in process, handle as raw encoder counts", None, "counts"),
-    ("in process, handle through the encoder estimator", None, "fit"),
-    ("line, 0 ticks late, handle through the encoder estimator", (5e-4, 2e-4, 2e-4), "fit"),
-    ("line, 1 tick late, handle through the encoder estimator", (1e-4, 2e-4, 2e-4), "fit"),
-    ("line, 2 ticks late, handle through the encoder estimator", (5e-4, 6e-4, 6e-4), "fit"),
+LINE_CASES = (  # (label, line (phi, up, down) s, handle, stamped)
+    ("in process, ideal handle", None, "ideal", True),
+    ("line, 0 ticks late (phi 0.5 ms, up/down 0.2 ms)", (5e-4, 2e-4, 2e-4), "ideal", True),
+    ("line, 1 tick late (phi 0.1 ms, up/down 0.2 ms)", (1e-4, 2e-4, 2e-4), "ideal", True),
+    ("line, 2 ticks late (phi 0.5 ms, up/down 0.6 ms)", (5e-4, 6e-4, 6e-4), "ideal", True),
+    ("line, 1 tick late, setpoints unstamped (a version-1 board)", (1e-4, 2e-4, 2e-4), "ideal", False),
+    ("line, 2 ticks late, setpoints unstamped (a version-1 board)", (5e-4, 6e-4, 6e-4), "ideal", False),
+    ("in process, handle as raw encoder counts", None, "counts", True),
+    ("in process, handle through the encoder estimator", None, "fit", True),
+    ("line, 0 ticks late, handle through the encoder estimator", (5e-4, 2e-4, 2e-4), "fit", True),
+    ("line, 1 tick late, handle through the encoder estimator", (1e-4, 2e-4, 2e-4), "fit", True),
+    ("line, 2 ticks late, handle through the encoder estimator", (5e-4, 6e-4, 6e-4), "fit", True),
 )
 
 
@@ -260,8 +270,8 @@ def compare_line_model(seconds: float) -> int:
     reads the same handle (the fair comparison: the serial driver reads the emulated board's counts through
     the encoder estimator, while ``telecath demo`` in process reads the scripted handle ideally)."""
     base = {}
-    for label, line, handle in LINE_CASES:
-        rms = line_model(seconds, line, handle)
+    for label, line, handle, stamped in LINE_CASES:
+        rms = line_model(seconds, line, handle, stamped)
         if line is None:
             base.setdefault(handle, rms)
         same = base.get(handle, rms)

@@ -130,6 +130,7 @@ class McuSim:
         self._saturated = np.zeros(5, dtype=bool)
         self.t: float | None = None
         self._t_set = 0.0
+        self._lead = 0.0
         self.lost_ticks = 0
         self.homing = HomingPhase.NOT_HOMED
         self._homing_since = 0.0
@@ -147,12 +148,17 @@ class McuSim:
         self.target[:] = self._encoder()
 
     # ------------------------------------------------------------------ host interface
-    def set_targets(self, position, velocity=None, accel=None) -> None:
-        """New targets; between two of them the board extrapolates along velocity and acceleration."""
+    def set_targets(self, position, velocity=None, accel=None, lead_s: float = 0.0) -> None:
+        """New targets; between two of them the board extrapolates along velocity and acceleration.
+
+        ``lead_s``: how long ago (s) the host planned them (a setpoint that waited for this tick):
+        they start that far along their extrapolation (at most ``extrapolation_s``), and a stale
+        target still brakes ``extrapolation_s`` after it arrived."""
         self.target = np.array(position, dtype=float)
         self.v_ff = np.zeros(5) if velocity is None else np.array(velocity, dtype=float)
         self.a_ff = np.zeros(5) if accel is None else np.array(accel, dtype=float)
-        self._t_set = self.t or 0.0
+        self._lead = min(max(lead_s, 0.0), self.config.extrapolation_s)
+        self._t_set = (self.t or 0.0) - self._lead
 
     def set_grippers(self, cart_closed: bool, forward_closed: bool) -> None:
         if self.homing not in (HomingPhase.DONE, HomingPhase.NOT_HOMED, HomingPhase.FAILED):
@@ -252,25 +258,26 @@ class McuSim:
         return any((p < 1.0) if c else (p > 0.0) for p, c in zip(self.grip_pos.tolist(), self.grip_cmd.tolist()))
 
     def _interpolated(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The target moved on since the host set it: along its velocity and acceleration for up to
-        ``extrapolation_s`` (never past a velocity zero), then braking at ``stale_decel`` to a stop. The
+        """The target moved on since the host planned it: along its velocity and acceleration until
+        ``extrapolation_s`` after it arrived (never past a velocity zero), then braking at ``stale_decel`` to a stop. The
         two drives of a synchronized pair get the same (position offset, velocity, acceleration) from
         the sequencer, so a late host stops them together (sequencer.coast mirrors this)."""
         tau = max((self.t or 0.0) - self._t_set, 0.0)
         if tau == 0.0 or not (self.v_ff.any() or self.a_ff.any()):
             return self.target, self.v_ff, self.a_ff
         v0, a0 = self.v_ff, self.a_ff
-        tau1 = min(tau, self.config.extrapolation_s)
+        window = self.config.extrapolation_s + self._lead
+        tau1 = min(tau, window)
         v1 = v0 + a0 * tau1
         stops = v1 * v0 < 0.0  # the acceleration would reverse it: stop at the zero crossing
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             t1 = np.where(stops, -v0 / np.where(a0 == 0.0, 1.0, a0), tau1)
         p1 = self.target + v0 * t1 + 0.5 * a0 * t1 * t1
         v1 = np.where(stops, 0.0, v1)
-        if tau <= self.config.extrapolation_s:
+        if tau <= window:
             return p1, v1, np.where(stops, 0.0, a0)
         d = self._stale_decel
-        late = tau - self.config.extrapolation_s
+        late = tau - window
         braking = late < np.abs(v1) / d  # by time, not by v2 != 0: rounding leaves v2 ~ 1e-15 at the stop
         tb = np.where(braking, late, np.abs(v1) / d)
         sign = np.sign(v1)

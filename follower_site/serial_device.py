@@ -97,17 +97,20 @@ class SerialFollowerMcu:
 
     # ------------------------------------------------------------------ FollowerMcu
     def set_targets(self, position, velocity=None, accel=None) -> None:
+        """Targets planned on the newest state read: the setpoint carries that state's board time."""
+        planned_at_us = self._state.board_time_us if self._state is not None else 0
         targets = (tuple(position), _ZERO5 if velocity is None else tuple(velocity),
                    _ZERO5 if accel is None else tuple(accel))
-        self._last_targets = targets
-        self.link.send(FollowerSetpoint(*targets, grippers=self._grippers))
+        self._last_targets = (targets, planned_at_us)
+        self.link.send(FollowerSetpoint(*targets, grippers=self._grippers, planned_at_us=planned_at_us))
 
     def set_grippers(self, cart_closed: bool, forward_closed: bool) -> None:
         bits = int(bool(cart_closed)) | int(bool(forward_closed)) << 1
         if bits != self._grippers:
             self._grippers = bits
             if self._last_targets is not None:  # every setpoint carries them; a change goes out at once
-                self.link.send(FollowerSetpoint(*self._last_targets, grippers=bits))
+                targets, planned_at_us = self._last_targets
+                self.link.send(FollowerSetpoint(*targets, grippers=bits, planned_at_us=planned_at_us))
 
     def hold(self) -> None:
         self.link.send(Hold())

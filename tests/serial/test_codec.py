@@ -88,9 +88,9 @@ def test_largest_payload_fits_and_one_more_is_refused():
 
 def test_pack_refuses_values_outside_their_field():
     with pytest.raises(ValueError, match="FollowerSetpoint"):
-        FollowerSetpoint((0.0,) * 5, (0.0,) * 5, (0.0,) * 5, grippers=256).pack()
+        FollowerSetpoint((0.0,) * 5, (0.0,) * 5, (0.0,) * 5, grippers=256, planned_at_us=0).pack()
     with pytest.raises(ValueError, match="expected 5"):
-        FollowerSetpoint((0.0,) * 4, (0.0,) * 5, (0.0,) * 5, grippers=0).pack()
+        FollowerSetpoint((0.0,) * 4, (0.0,) * 5, (0.0,) * 5, grippers=0, planned_at_us=0).pack()
 
 
 def test_enumerations_match_the_follower_names():
@@ -100,7 +100,7 @@ def test_enumerations_match_the_follower_names():
 
 
 def test_budget_counts_the_encoded_frame():
-    setpoint = FollowerSetpoint((1.0,) * 5, (1.0,) * 5, (1.0,) * 5, 3)
+    setpoint = FollowerSetpoint((1.0,) * 5, (1.0,) * 5, (1.0,) * 5, 3, 0xFFFFFFFF)
     assert frame_bytes(FollowerSetpoint) == len(encode_message(setpoint, 1)) == payload_size(FollowerSetpoint) + 9
     rows = {(r.board, r.direction): r for r in budget(1000.0)}
     follower_down = rows[("follower", "host->board")]

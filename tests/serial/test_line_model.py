@@ -1,6 +1,7 @@
 """The offline model of the serial line (benchmarks/serial_latency.py --line-model): the shipped
 mechanism device on McuSim behind a line two board ticks long, in simulated time, so deterministic:
-the benchmark's evidence of what the board tick's phase costs runs from a fresh clone."""
+the benchmark's evidence of what the board tick's phase costs, and that stamped setpoints win it
+back, runs from a fresh clone."""
 
 from __future__ import annotations
 
@@ -10,6 +11,8 @@ from pathlib import Path
 import pytest
 
 BENCHMARK = Path(__file__).resolve().parents[2] / "benchmarks" / "serial_latency.py"
+IN_PHASE = (5e-4, 2e-4, 2e-4)  # the board ticks between a setpoint's arrival and the host's next read
+TWO_TICKS_LATE = (5e-4, 6e-4, 6e-4)  # 0.6 ms each way
 
 
 @pytest.fixture(scope="module")
@@ -20,10 +23,17 @@ def bench():
     return module
 
 
-def test_a_line_two_board_ticks_long_tracks_worse_than_in_process_and_one_in_phase_does_not(bench):
+def test_unstamped_setpoints_two_board_ticks_late_track_worse_than_in_process_and_in_phase_do_not(bench):
     seconds = 1.5
     in_process = bench.line_model(seconds, None)
-    in_phase = bench.line_model(seconds, (5e-4, 2e-4, 2e-4))  # the board ticks between arrival and the next read
-    late = bench.line_model(seconds, (5e-4, 6e-4, 6e-4))  # 0.6 ms each way: two ticks late
+    in_phase = bench.line_model(seconds, IN_PHASE, stamped=False)
+    late = bench.line_model(seconds, TWO_TICKS_LATE, stamped=False)
     assert in_phase == pytest.approx(in_process, rel=1e-3)
     assert all(worse > 1.05 * base for worse, base in zip(late, in_process)), (in_process, late)
+
+
+def test_setpoints_stamped_with_the_state_they_answer_track_as_in_process_two_ticks_late(bench):
+    seconds = 1.5
+    in_process = bench.line_model(seconds, None)
+    late = bench.line_model(seconds, TWO_TICKS_LATE)
+    assert late == pytest.approx(in_process, rel=0.03), (in_process, late)  # T 1.02 in 1.5 s (1.01 in 10 s)

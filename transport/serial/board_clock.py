@@ -18,6 +18,13 @@ class BoardClock:
         return (self._wraps * (1 << 32) + board_us) * 1e-6
 
 
+def elapsed_us(now_us: int, then_us: int) -> int:
+    """Microseconds from board time ``then_us`` to ``now_us`` across a wrap of the 32-bit clock
+    (negative when ``then_us`` is later)."""
+    d = (now_us - then_us) & 0xFFFFFFFF
+    return d - (1 << 32) if d >= 1 << 31 else d
+
+
 class BoardTimeEstimate:
     """The board's clock as seen from the host: host arrival time minus board time of each state,
     the smallest over the last one to two ``window_s`` (the quickest way up the line; renewed, as a
@@ -46,4 +53,4 @@ class BoardTimeEstimate:
         return host_s - offset
 
 
-__all__ = ["BoardClock", "BoardTimeEstimate"]
+__all__ = ["BoardClock", "BoardTimeEstimate", "elapsed_us"]

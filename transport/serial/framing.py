@@ -16,11 +16,11 @@ import struct
 import msgspec
 from cobs import cobs
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 DELIMITER = b"\x00"
 HEADER = struct.Struct("<BBHB")  # version, type, seq, flags
 CRC_SIZE = 2
-MAX_PAYLOAD = 96  # bytes; every message fits (the largest, a follower setpoint, is 61)
+MAX_PAYLOAD = 96  # bytes; every message fits (the largest, a follower setpoint, is 65)
 MAX_RAW = HEADER.size + MAX_PAYLOAD + CRC_SIZE
 MAX_ENCODED = MAX_RAW + (MAX_RAW + 253) // 254  # COBS adds one byte per started 254
 

@@ -156,14 +156,19 @@ class Error(Message, frozen=True):
 class FollowerSetpoint(Message, frozen=True):
     """Host->board, every tick: per drive (drives.DRIVE_KEYS order) a position target (mm or deg)
     with velocity (/s) and acceleration (/s²) feed-forward; ``grippers`` bit 0 cart closed, bit 1
-    forward closed."""
+    forward closed; ``planned_at_us``: the board time (a FollowerState's ``board_time_us``) of the
+    state the host planned the targets on. They hold at that time, so the board starts them that
+    far along their feed-forward (at most its extrapolation window): a setpoint that waited a tick
+    for the board is as good as one in time."""
 
     TYPE: ClassVar[int] = 0x10
-    LAYOUT = (("position", "f", 5), ("velocity", "f", 5), ("accel", "f", 5), ("grippers", "B", 0))
+    LAYOUT = (("position", "f", 5), ("velocity", "f", 5), ("accel", "f", 5), ("grippers", "B", 0),
+              ("planned_at_us", "I", 0))
     position: tuple[float, ...]
     velocity: tuple[float, ...]
     accel: tuple[float, ...]
     grippers: int
+    planned_at_us: int
 
 
 class Hold(Message, frozen=True):

@@ -117,7 +117,7 @@ const char *tc_layout(uint8_t type) {
     case TC_PONG: return "HBI*";
     case TC_CONFIG_GET: return "B";
     case TC_ERROR: return "HBBB";
-    case TC_FOLLOWER_SETPOINT: return "fffffffffffffffB";
+    case TC_FOLLOWER_SETPOINT: return "fffffffffffffffBI";
     case TC_HOLD: return "";
     case TC_HOME_START: return "";
     case TC_HOMING_STATUS: return "HBBB";

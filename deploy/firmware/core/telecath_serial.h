@@ -12,7 +12,7 @@
 extern "C" {
 #endif
 
-#define TC_PROTOCOL_VERSION 1u
+#define TC_PROTOCOL_VERSION 2u
 #define TC_HEADER_SIZE 5u
 #define TC_CRC_SIZE 2u
 #define TC_MAX_PAYLOAD 96u

@@ -13,6 +13,7 @@
 static const uint32_t TICK_US = 1000;          // 1 kHz board tick
 static const uint32_t HOST_TIMEOUT_US = 100000; // no setpoint for 100 ms: hold (fault bit host_timeout)
 static const float EXTRAPOLATION_S = 0.005f;
+static const int32_t EXTRAPOLATION_US = 5000;
 
 enum HomingPhase { NOT_HOMED, RELEASE, SEEK_SWITCHES, CLEAR_PROXIMITY, SEEK_PROXIMITY, GO_HOME, LOAD, DONE, FAILED };
 
@@ -28,7 +29,8 @@ static tc_endpoint link;
 static Servo cart_gripper, forward_gripper;
 static uint8_t gripper_cmd = 0;  // bit 0 cart closed, bit 1 forward closed
 static uint16_t applied_seq = 0;
-static uint32_t t_setpoint_us = 0, next_tick_us = 0;
+static uint32_t t_setpoint_us = 0, t_received_us = 0, next_tick_us = 0;
+static float lead_s = 0;  // how long before its arrival the host planned the setpoint (at most EXTRAPOLATION_S)
 static uint8_t homing = NOT_HOMED;
 static uint16_t faults = 0;
 static uint8_t fault_detail = 0;
@@ -85,7 +87,14 @@ static int on_message(void *ctx, const tc_frame *f, const tc_message *m, uint8_t
       }
       gripper_cmd = (uint8_t)m->values[15].i;
       applied_seq = f->seq;
-      t_setpoint_us = micros();
+      {  // the targets hold at the board time of the state they were planned on (planned_at_us)
+        uint32_t now = micros();
+        int32_t lead = (int32_t)(now - (uint32_t)m->values[16].i);
+        lead = lead < 0 ? 0 : lead > EXTRAPOLATION_US ? EXTRAPOLATION_US : lead;
+        t_received_us = now;
+        t_setpoint_us = now - (uint32_t)lead;
+        lead_s = lead * 1e-6f;
+      }
       faults &= ~2u;
       return 0;
     case TC_HOLD:
@@ -126,11 +135,12 @@ static int on_message(void *ctx, const tc_frame *f, const tc_message *m, uint8_t
 
 static void control_tick(float dt) {
   float tau = (micros() - t_setpoint_us) * 1e-6f;
-  bool stale = tau > EXTRAPOLATION_S;
-  if (micros() - t_setpoint_us > HOST_TIMEOUT_US) faults |= 2u;
+  float window = EXTRAPOLATION_S + lead_s;  // a stale target brakes EXTRAPOLATION_S after it arrived
+  bool stale = tau > window;
+  if (micros() - t_received_us > HOST_TIMEOUT_US) faults |= 2u;
   for (int i = 0; i < FOLLOWER_DRIVES; i++) {
     Drive &d = drives[i];
-    float t = stale ? EXTRAPOLATION_S : tau;
+    float t = stale ? window : tau;
     float target = d.target + d.v_ff * t + 0.5f * d.a_ff * t * t;  // (the braking of a stale target: mcu_sim.py)
     float e = target - position(i);
     float u = d.v_ff + FOLLOWER_TAU_S[i] * d.a_ff + d.kp * e + d.ki * d.integral + d.kd * (e - d.prev_error) / dt;
