@@ -60,6 +60,16 @@ def test_tdpa_without_delay_is_transparent():
     assert r["position_error_rms_mm"] < 0.5
 
 
+@pytest.mark.xfail(strict=True, reason="open: at 500 Hz and no delay, tdpa with the lag follower settles into a "
+                   "0.17 mm limit cycle (stable at 400 (0.11 mm), 667, 800 and 1000 Hz; at 500 Hz stable with the "
+                   "handle's encoder fit over 10 or 60 ms, not over 20, 30 or 45 ms): a thin margin of the zero-delay "
+                   "loop, not the fit's lag alone. The deterministic form of the two-process xfail in "
+                   "tests/integration/test_contact_experiment.py (also 500 Hz, 3 of 10 runs)")
+def test_tdpa_without_delay_is_stable_at_500_hz():
+    r = contact("tdpa", rate_hz=500.0, duration_s=9.0)
+    assert r["verdict"] == "stable", r["oscillation_mm"]
+
+
 def test_lockstep_runs_are_deterministic():
     a = contact("tdpa", INTERCITY, seed=3)
     b = contact("tdpa", INTERCITY, seed=3)
