@@ -137,3 +137,16 @@ def test_python_driver_talks_to_the_c_board_over_a_pty(board_host):
         proc.wait(timeout=5)
         os.close(master)
         os.close(slave)
+
+
+def test_the_follower_sketch_compiles_against_the_core():
+    """The Due sketch is not built for the board in CI; the host's C++ compiler checks it against the
+    core's header with the Arduino calls it makes stood in (deploy/firmware/host/arduino)."""
+    cxx = shutil.which("c++") or shutil.which("g++") or shutil.which("clang++")
+    if cxx is None:
+        pytest.skip("no C++ compiler on this machine (c++, g++ or clang++): the follower sketch is not checked")
+    out = subprocess.run([cxx, "-std=c++11", "-fsyntax-only", "-Wall", "-Wextra", "-Werror",
+                          "-I", str(FIRMWARE / "host" / "arduino"), "-I", str(FIRMWARE / "core"),
+                          "-I", str(FIRMWARE / "follower"), "-include", "Arduino.h", "-x", "c++",
+                          str(FIRMWARE / "follower" / "follower.ino")], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr[-3000:]

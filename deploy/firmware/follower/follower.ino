@@ -166,9 +166,9 @@ static void send_state(void) {
     s.values[7 + i].i = (fabsf(drives[i].velocity_cmd) > 0) | ((homing == DONE) << 2);
   }
   s.values[12].i = ((gripper_cmd & 1) ? 2 : 0) | ((gripper_cmd & 2) ? 2 << 2 : 0);  // no gripper feedback: as commanded
-  s.values[13].i = !digitalRead(PIN_LIMIT_HANDLER_REAR) | !digitalRead(PIN_LIMIT_HANDLER_FRONT) << 1 |
-                   !digitalRead(PIN_LIMIT_CART_REAR) << 2 | !digitalRead(PIN_LIMIT_CART_FRONT) << 3 |
-                   !digitalRead(PIN_IR_HANDLER) << 4 | !digitalRead(PIN_IR_FEEDER) << 5;
+  s.values[13].i = (!digitalRead(PIN_LIMIT_HANDLER_REAR)) | (!digitalRead(PIN_LIMIT_HANDLER_FRONT)) << 1 |
+                   (!digitalRead(PIN_LIMIT_CART_REAR)) << 2 | (!digitalRead(PIN_LIMIT_CART_FRONT)) << 3 |
+                   (!digitalRead(PIN_IR_HANDLER)) << 4 | (!digitalRead(PIN_IR_FEEDER)) << 5;
   s.values[14].i = homing;
   s.values[15].i = faults;
   s.values[16].i = fault_detail;
