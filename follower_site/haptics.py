@@ -60,8 +60,9 @@ class ContactFollowerDevice(LagFollowerDevice):
 # Both sites' coupling parameters with the mechanism follower: its introducer friction (0.1 N, five times
 # the lag follower's) is paid for by the master's damper alone where the force comes back only after the
 # hand has moved, so b_m rises to 25 N s/m (0.1 N at the hand's 4 mm/s) towards a 1 s round trip.
-MECHANISM_PARAMS = (replace(DEFAULT_PARAMS[0], tdpa=replace(DEFAULT_PARAMS[0].tdpa, master_damping_long=25.0)),
-                    *DEFAULT_PARAMS[1:])
+MECHANISM_PARAMS = (replace(DEFAULT_PARAMS[0], tdpa=replace(DEFAULT_PARAMS[0].tdpa, master_damping_long=25.0,
+                                                              book_window_s=0.0)),
+                    *DEFAULT_PARAMS[1:])  # booked over 60 ms, the mechanism's 100 ms case oscillated (docs/coupling.md)
 COUPLING_PARAMS_FOR = {"lag": DEFAULT_PARAMS, "mechanism": MECHANISM_PARAMS}  # by follower device kind
 
 

@@ -114,6 +114,7 @@ class MasterCore:
                                                     limits=config.follower_limits)
         self.mapping = mapping.initial_state(self.mapping_config)
         self.haptics = MasterHaptics(config.coupling, config.coupling_params)
+        self._was_sending = False
         self.machine: ModeMachine[MasterMode] = ModeMachine("master", MasterMode.IDLE, TRANSITIONS, {
             MasterMode.ENGAGING: ModeHooks(enter=self._enter_engaging),
             MasterMode.FOLLOWER_HOLD: ModeHooks(enter=self._enter_follower_hold),
@@ -166,9 +167,12 @@ class MasterCore:
         self._transitions(now, reading, inbox.rtt_s or 0.0, any(not alive for alive in inbox.presence))
         velocity = port_velocity = Joints.ZERO
         if self.sending:
+            if not self._was_sending:
+                self.haptics.start()
             self._reindex()
             self.mapping, self.setpoint, velocity, port_velocity = mapping.step(
                 self.mapping_config, self.mapping, reading.handle, reading.velocity, reading.pedal, self.period)
+        self._was_sending = self.sending
         self.seq += 1
         command = MasterCommand(session_id=self.session_id, seq=self.seq, t_send=now, setpoint=self.setpoint,
                                 velocity=velocity, engaged=self.sending, clutch=not reading.pedal,
@@ -247,6 +251,7 @@ class MasterCore:
                 self._offset_refused_for = fb.engage_seq
             return
         self.mapping = mapping.reindex(self.mapping, fb.engage_offset)
+        self.haptics.shift(Joints.ZERO - fb.engage_offset)
         self.reindexed_for = fb.engage_seq
 
     def _at_rest(self) -> bool:
@@ -288,7 +293,8 @@ class MasterCore:
             fb = None  # the follower is still bound to another master: its force is not ours to feel
         return self.haptics.render(None if fb is None else fb.seq, None if fb is None else fb.force,
                                    None if fb is None else fb.coupling, port_velocity, dt,
-                                   self.mapping.scale.as_tuple(), self.mapping.clutched, rtt_s)
+                                   self.mapping.scale.as_tuple(), self.mapping.clutched, rtt_s,
+                                   (now, self.setpoint))
 
     def set_scale(self, dof: int, value: float) -> None:
         """Change one DOF's mapping scale while running; the setpoint does not jump."""

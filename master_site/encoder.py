@@ -36,6 +36,13 @@ class EncoderFit:
         self._velocity = []
         self._line = None
 
+    def shift(self, offset) -> None:
+        """The positions were re-indexed by ``offset`` (one value per axis): the same motion, no jump."""
+        self._samples = deque((t, tuple(a + b for a, b in zip(q, offset))) for t, q in self._samples)
+        if self._line is not None:
+            t_mean, q_mean = self._line
+            self._line = (t_mean, [a + b for a, b in zip(q_mean, offset)])
+
     @property
     def newest_t(self) -> float | None:
         return self._samples[-1][0] if self._samples else None

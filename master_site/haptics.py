@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+from master_site.encoder import EncoderFit
 from telecath.core.coupling import DEFAULT_PARAMS, FORCE_SI, POSITION_SI, MasterCoupling, packet_from_wire
 from telecath.core.joints import Forces, Joints
 from telecath.core.messages import CouplingPacket
@@ -21,10 +22,26 @@ class MasterHaptics:
     def __init__(self, kind: str = "direct", params=DEFAULT_PARAMS):
         self.coupling = MasterCoupling(kind, params)
         self._fb_seq_used: int | None = None
+        # per DOF, the positions sent, where the law books their slope (TdpaParams.book_window_s)
+        self._booked = [EncoderFit(w) if (w := getattr(p, "book_window_s", 0.0)) > 0 else None
+                        for p in self.coupling.params]
+
+    def start(self) -> None:
+        """A new engaged spell: the positions sent before it are not this motion's."""
+        for fit in self._booked:
+            if fit is not None:
+                fit.reset()
+
+    def shift(self, offset: Joints) -> None:
+        """The positions sent were re-indexed by ``offset`` (interface units): the same motion, no jump."""
+        for fit, d, si in zip(self._booked, offset.as_tuple(), POSITION_SI):
+            if fit is not None:
+                fit.shift((d * si,))
 
     def render(self, fb_seq: int | None, fb_force: Forces | None, fb_packet: CouplingPacket | None,
                velocity: Joints, dt: float, scale: tuple[float, float, float],
-               clutched: tuple[bool, bool, bool], rtt_s: float | None = None) -> Forces:
+               clutched: tuple[bool, bool, bool], rtt_s: float | None = None,
+               sent: tuple[float, Joints] | None = None) -> Forces:
         """The force on the handle this tick (N, mN·m).
 
         fb_seq, fb_force, fb_packet: the newest fresh feedback (None: none, or too old; renders
@@ -33,6 +50,8 @@ class MasterHaptics:
         scale: follower = scale x master per DOF; the force is scaled back so that the power
         at the handle equals the power at the port. A clutched DOF renders nothing.
         rtt_s: the measured round-trip time to the follower (s; None: not known yet).
+        sent: (now s, the positions sent this tick, follower frame); needed where a DOF's law books
+        their slope (``book_window_s``).
         """
         incoming = None
         if fb_seq is not None and fb_seq != self._fb_seq_used:
@@ -40,8 +59,25 @@ class MasterHaptics:
             incoming = packet_from_wire(fb_packet)
         v = [a * b for a, b in zip(velocity.as_tuple(), POSITION_SI)]
         f_fb = None if fb_force is None else [a * b for a, b in zip(fb_force.as_tuple(), FORCE_SI)]
-        f = self.coupling.step(v, f_fb, incoming, dt, rtt_s=rtt_s)
+        f = self.coupling.step(self._booked_velocity(v, sent, clutched), f_fb, incoming, dt, v_smooth=v,
+                               rtt_s=rtt_s)
         return Forces(*(0.0 if clutched[i] else f[i] * scale[i] / FORCE_SI[i] for i in range(3)))
+
+    def _booked_velocity(self, v: list[float], sent: tuple[float, Joints] | None,
+                         clutched: tuple[bool, bool, bool]) -> list[float]:
+        """The velocity each DOF's observer books (SI): the slope of the positions sent where its law
+        asks for it (0 while clutched), else the handle's ``v``."""
+        if not any(self._booked):
+            return v
+        if sent is None:
+            raise ValueError("render: sent=(now, positions) is needed where a law books the positions' slope")
+        now, position = sent
+        booked = list(v)
+        for i, (fit, q, si) in enumerate(zip(self._booked, position.as_tuple(), POSITION_SI)):
+            if fit is not None:
+                slope = fit.update(now, (q * si,))[0]
+                booked[i] = 0.0 if clutched[i] else slope
+        return booked
 
 
 MASTER_TRACE_FIELDS = ("t", "handle_T", "handle_true_T", "setpoint_T", "render_T", "render_R", "render_B",

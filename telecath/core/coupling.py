@@ -123,6 +123,9 @@ class TdpaParams:
     damping_fill: master only, the fraction of the follower's tank (:func:`tank_size`) the master's
         damper keeps filled: b_m acts in proportion to how far the follower's budget, as the master
         estimates it, is below that level, and not at all above it (0: b_m always acts in full).
+    book_window_s: master only, the observer books the handle's motion as the slope of the positions
+        the master sends over this window (s; :class:`master_site.haptics.MasterHaptics`), the damper
+        still acts on the handle's velocity as its device estimates it (0: that velocity for both).
     """
 
     master_damping: float = 0.0
@@ -141,6 +144,7 @@ class TdpaParams:
     damping_fill: float = 0.0
     master_damping_long: float = 0.0
     damping_rtt: float = 1.0
+    book_window_s: float = 0.0
 
     def __post_init__(self) -> None:
         _check_non_negative(self)
@@ -176,10 +180,11 @@ DEFAULT_PARAMS: tuple[DofParams, DofParams, DofParams] = (
         # stiffness_bound: the stiffest wall (2000 N/m) plus its damping over one 1 kHz tick, with margin;
         # force_jump_bound: a Coulomb friction reversal (2 x 0.02 N insertion), with margin; tank: 300 µJ at
         # zero round trip down to 30 µJ (about one master encoder count, 75 µm, at 0.4 N) at long ones, from
-        # lockstep sweeps (see docs/coupling.md).
+        # lockstep sweeps (see docs/coupling.md); book_window_s: booked over 60 ms, the encoder's count noise
+        # no longer cuts the force often enough to keep a limit cycle going (docs/coupling.md).
         tdpa=TdpaParams(master_damping=5.0, force_rate=30.0, drift_gain=10.0, drift_speed_max=0.02,
                         push_cutoff_force=0.05, stiffness_bound=5000.0, force_jump_bound=0.05, tank_max=3e-4,
-                        tank_min=3e-5, tank_rtt=0.005, damping_fill=0.5)),
+                        tank_min=3e-5, tank_rtt=0.005, damping_fill=0.5, book_window_s=0.060)),
     # rotation and knob: force_jump_bound a friction reversal of 2 x 0.05 mN·m, with margin; no tank bound
     DofParams(
         wave=WaveParams(impedance=2e-4, drift_gain=10.0, drift_speed_max=0.5, drift_cutoff_force=2e-4),

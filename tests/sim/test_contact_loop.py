@@ -29,7 +29,7 @@ def test_passive_couplings_are_stable_with_100_ms_delay(coupling):
     r = contact(coupling, DELAY_100)
     assert r["verdict"] == "stable"
     assert min(r["energy_min_j"].values()) >= -1e-6
-    assert r["oscillation_mm"]["late"] < 0.08  # 10 seeds of tdpa: at most 0.043
+    assert r["oscillation_mm"]["late"] < 0.08  # tdpa, seed 1: 0.054 (seeds 1-10: 0 to 0.140, see below)
     assert r["force_peak_n"] > 0.1  # it did press into the wall
 
 
@@ -47,7 +47,7 @@ def test_tdpa_is_stable_at_500_ms_with_jitter_and_bursty_loss(seed):
     r = contact("tdpa", INTERCITY, seed=seed)
     assert r["verdict"] == "stable"
     assert min(r["energy_min_j"].values()) >= -1e-6
-    assert r["oscillation_mm"]["late"] < 0.1 / 1.5  # with margin against the verdict's threshold
+    assert r["oscillation_mm"]["late"] < 0.08  # seeds 1-8: 0.042-0.066, against the verdict's 0.1
     assert r["free_space_error_mm"] < 1.0
 
 
@@ -60,12 +60,26 @@ def test_tdpa_without_delay_is_transparent():
     assert r["position_error_rms_mm"] < 0.5
 
 
-@pytest.mark.xfail(strict=True, reason="open: at 500 Hz and no delay, tdpa with the lag follower settles into a "
-                   "0.17 mm limit cycle (stable at 400 (0.11 mm), 667, 800 and 1000 Hz; at 500 Hz stable with the "
-                   "handle's encoder fit over 10 or 60 ms, not over 20, 30 or 45 ms): a thin margin of the zero-delay "
-                   "loop, not the fit's lag alone. The deterministic form of the two-process xfail in "
-                   "tests/integration/test_contact_experiment.py (also 500 Hz, 3 of 10 runs)")
+@pytest.mark.parametrize("seed", [3, 6])
+def test_tdpa_with_100_ms_delay_settles_for_the_seeds_that_used_to_oscillate(seed):
+    """While the master's observer booked the device's 30 ms velocity estimate, seeds 3 and 6 (of 10)
+    kept a 0.12-0.14 mm limit cycle going at the master; booked over 60 ms of the positions sent
+    (TdpaParams.book_window_s) all 10 settle (late 0-0.051 mm)."""
+    r = contact("tdpa", DELAY_100, seed=seed)
+    assert r["verdict"] == "stable", r["oscillation_mm"]
+    assert r["oscillation_mm"]["late"] < 0.08
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_tdpa_without_delay_settles_with_2_ms_of_jitter(seed):
+    """With the device's 30 ms velocity booked, 3 of 8 seeds oscillated at 0.18-0.25 mm here."""
+    r = contact("tdpa", ImpairmentSpec(jitter_s=0.002), seed=seed)
+    assert r["verdict"] == "stable", r["oscillation_mm"]
+    assert r["force_tracking_ratio"] == pytest.approx(1.0, abs=0.05)
+
+
 def test_tdpa_without_delay_is_stable_at_500_hz():
+    """At 500 Hz the 30 ms velocity left a 0.17 mm limit cycle (the two-process contact test runs at 500 Hz)."""
     r = contact("tdpa", rate_hz=500.0, duration_s=9.0)
     assert r["verdict"] == "stable", r["oscillation_mm"]
 
