@@ -11,7 +11,7 @@ KEYS = ("verdict", "energy_min_j", "force_peak_n", "force_rms_n", "position_erro
 
 @pytest.mark.xfail(strict=False, reason="22 of 23 two-process runs passed since the master's observer books the "
                    "positions sent over 60 ms (TdpaParams.book_window_s; 6 of 6 on a quiet machine, 16 of 17 beside "
-                   "two busy loops; was 7 of 10 with the device's 30 ms velocity). The one failure was not captured: "
+                   "two to four busy loops; was 7 of 10 with the device's 30 ms velocity). The one failure was not captured: "
                    "non-strict until it is understood; the lockstep form is tests/sim/test_contact_loop.py's "
                    "zero-delay cases")
 def test_tdpa_contact_without_delay_is_stable_passive_and_transparent(tmp_path):
