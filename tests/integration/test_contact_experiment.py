@@ -9,11 +9,11 @@ KEYS = ("verdict", "energy_min_j", "force_peak_n", "force_rms_n", "position_erro
         "free_space_error_mm", "force_tracking_ratio", "force_ripple_n")
 
 
-@pytest.mark.xfail(strict=False, reason="22 of 23 two-process runs passed since the master's observer books the "
-                   "positions sent over 60 ms (TdpaParams.book_window_s; 6 of 6 on a quiet machine, 16 of 17 beside "
-                   "two to four busy loops; was 7 of 10 with the device's 30 ms velocity). The one failure was not captured: "
-                   "non-strict until it is understood; the lockstep form is tests/sim/test_contact_loop.py's "
-                   "zero-delay cases")
+@pytest.mark.xfail(strict=False, reason="open: on a loaded host the follower's energy dips below the -1e-6 J bound "
+                   "(-7e-6 and -1.2e-5 J in 2 of 10 runs beside two busy loops; the split observer's dip, also "
+                   "-1.9e-6 J in lockstep). Stable in every run since the master's observer books the positions "
+                   "sent over 60 ms (TdpaParams.book_window_s; 3 of 10 oscillated before); 6 of 6 passed on a "
+                   "quiet machine")
 def test_tdpa_contact_without_delay_is_stable_passive_and_transparent(tmp_path):
     # 500 Hz and a lenient watchdog: this shared 2-core machine also runs other tests.
     proc = run_cli("experiment", "contact", "--coupling", "tdpa", "--duration", "9", "--json", "--rate", "500",
