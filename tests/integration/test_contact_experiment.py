@@ -11,7 +11,7 @@ KEYS = ("verdict", "energy_min_j", "force_peak_n", "force_rms_n", "position_erro
 
 @pytest.mark.xfail(strict=False, reason="open: on a loaded host the follower's energy dips below the -1e-6 J bound "
                    "(-7e-6 and -1.2e-5 J in 2 of 10 runs beside two busy loops; the split observer's dip, also "
-                   "-1.9e-6 J in lockstep). Stable in every run since the master's observer books the positions "
+                   "-1.9e-6 J in lockstep). Stable in every run kept since the master's observer books the positions "
                    "sent over 60 ms (TdpaParams.book_window_s; 3 of 10 oscillated before); 6 of 6 passed on a "
                    "quiet machine")
 def test_tdpa_contact_without_delay_is_stable_passive_and_transparent(tmp_path):
