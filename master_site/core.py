@@ -114,7 +114,6 @@ class MasterCore:
                                                     limits=config.follower_limits)
         self.mapping = mapping.initial_state(self.mapping_config)
         self.haptics = MasterHaptics(config.coupling, config.coupling_params)
-        self._was_sending = False
         self.machine: ModeMachine[MasterMode] = ModeMachine("master", MasterMode.IDLE, TRANSITIONS, {
             MasterMode.ENGAGING: ModeHooks(enter=self._enter_engaging),
             MasterMode.FOLLOWER_HOLD: ModeHooks(enter=self._enter_follower_hold),
@@ -167,12 +166,9 @@ class MasterCore:
         self._transitions(now, reading, inbox.rtt_s or 0.0, any(not alive for alive in inbox.presence))
         velocity = port_velocity = Joints.ZERO
         if self.sending:
-            if not self._was_sending:
-                self.haptics.start()
             self._reindex()
             self.mapping, self.setpoint, velocity, port_velocity = mapping.step(
                 self.mapping_config, self.mapping, reading.handle, reading.velocity, reading.pedal, self.period)
-        self._was_sending = self.sending
         self.seq += 1
         command = MasterCommand(session_id=self.session_id, seq=self.seq, t_send=now, setpoint=self.setpoint,
                                 velocity=velocity, engaged=self.sending, clutch=not reading.pedal,
@@ -279,6 +275,7 @@ class MasterCore:
         closed = self.config.control == "closed" and fb.tip_setpoint is not None
         self.mapping = mapping.engage(self.mapping_config, self.mapping, self._reading.handle,
                                       fb.tip_setpoint if closed else fb.measured)
+        self.haptics.start()  # every engaged spell starts here, indexed afresh
 
     def _enter_follower_hold(self, now: float, reason: str) -> None:
         self._repressed = False
