@@ -15,6 +15,8 @@ import math
 import threading
 import time
 
+import msgspec
+
 from follower_site.device import GripState, HomingPhase, McuReading
 from follower_site.drives import DRIVE_KEYS, FollowerDrives
 from follower_site.mechanism_device import MechanismConfig, MechanismFollowerDevice, config_from_args, follower_limits
@@ -64,7 +66,7 @@ class SerialFollowerMcu:
         self._reading = McuReading(t=0.0, position=_ZERO5, grippers=(GripState.OPEN, GripState.OPEN),
                                    switches=(False,) * 4, proximity=(False, False), homing=HomingPhase.NOT_HOMED)
         self._grippers = 0
-        self._last_targets: tuple | None = None
+        self._last_setpoint: FollowerSetpoint | None = None
         self.config: list[DriveConfig] = []
         self.check_config()
         self.step_to(0.0)
@@ -98,25 +100,24 @@ class SerialFollowerMcu:
     # ------------------------------------------------------------------ FollowerMcu
     def set_targets(self, position, velocity=None, accel=None) -> None:
         """Targets planned on the newest state read: the setpoint carries that state's board time."""
-        planned_at_us = self._state.board_time_us if self._state is not None else 0
-        targets = (tuple(position), _ZERO5 if velocity is None else tuple(velocity),
-                   _ZERO5 if accel is None else tuple(accel))
-        self._last_targets = (targets, planned_at_us)
-        self.link.send(FollowerSetpoint(*targets, grippers=self._grippers, planned_at_us=planned_at_us))
+        self._last_setpoint = FollowerSetpoint(
+            tuple(position), _ZERO5 if velocity is None else tuple(velocity), _ZERO5 if accel is None else tuple(accel),
+            grippers=self._grippers, planned_at_us=self._state.board_time_us if self._state is not None else 0)
+        self.link.send(self._last_setpoint)
 
     def set_grippers(self, cart_closed: bool, forward_closed: bool) -> None:
         bits = int(bool(cart_closed)) | int(bool(forward_closed)) << 1
         if bits != self._grippers:
             self._grippers = bits
-            if self._last_targets is not None:  # every setpoint carries them; a change goes out at once
-                targets, planned_at_us = self._last_targets
-                self.link.send(FollowerSetpoint(*targets, grippers=bits, planned_at_us=planned_at_us))
+            if self._last_setpoint is not None:  # every setpoint carries them; a change goes out at once
+                self._last_setpoint = msgspec.structs.replace(self._last_setpoint, grippers=bits)
+                self.link.send(self._last_setpoint)
 
     def hold(self) -> None:
         self.link.send(Hold())
 
     def start_homing(self) -> None:
-        self._last_targets = None
+        self._last_setpoint = None
         self.link.request(HomeStart())
 
     def home(self, timeout_s: float = HOMING_TIMEOUT_S) -> bool:
