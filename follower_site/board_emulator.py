@@ -16,7 +16,7 @@ from follower_site.device import GripState
 from follower_site.drives import DRIVE_KEYS
 from follower_site.mcu_sim import McuConfig, McuSim
 from follower_site.device import HomingPhase
-from transport.serial.board_clock import elapsed_us
+from transport.serial.board_clock import board_time_us, elapsed_us
 from transport.serial.messages import (FOLLOWER_FAULT_BITS, GRIP_STATES, HOMING_PHASES, BoardKind, ConfigGet,
                                        DriveConfig, Error, ErrorCode, FollowerSetpoint, FollowerState, Hold, HomeStart,
                                        HomingStatus, Message, Ping, Pong)
@@ -92,7 +92,7 @@ class FollowerBoard:
             return [Error(request_seq=seq, code=ErrorCode.OUT_OF_RANGE, offending_type=sp.TYPE, detail=1)]
         if self.mcu.homing.value in _HOMING_BUSY:
             return [Error(request_seq=seq, code=ErrorCode.BUSY, offending_type=sp.TYPE)]
-        lead_us = elapsed_us(self._board_time_us(), sp.planned_at_us)
+        lead_us = elapsed_us(board_time_us(self.mcu.t or 0.0), sp.planned_at_us)
         self.mcu.set_targets(sp.position, sp.velocity, sp.accel, lead_s=lead_us * 1e-6)
         self.mcu.set_grippers(bool(sp.grippers & 1), bool(sp.grippers & 2))
         self.applied_seq = seq
@@ -115,13 +115,9 @@ class FollowerBoard:
                 faults |= 1 << FOLLOWER_FAULT_BITS.index(name)
                 if name == "homing_timeout" and phase in HOMING_PHASES:
                     detail = HOMING_PHASES.index(phase)
-        return FollowerState(board_time_us=self._board_time_us(), applied_seq=self.applied_seq,
+        return FollowerState(board_time_us=board_time_us(reading.t), applied_seq=self.applied_seq,
                              counts=counts, drive_status=status, grippers=_GRIP_CODE[g[0]] | _GRIP_CODE[g[1]] << 2,
                              io=io, homing=_PHASE_CODE[reading.homing], faults=faults, fault_detail=detail)
-
-    def _board_time_us(self) -> int:
-        """The board clock (µs, 32 bits) at the simulated board's last tick."""
-        return int(round((self.mcu.t or 0.0) * 1e6)) & 0xFFFFFFFF
 
     def _homing_status(self, seq: int) -> HomingStatus:
         mcu = self.mcu

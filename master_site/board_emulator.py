@@ -15,6 +15,7 @@ from typing import Callable
 from master_site.device import MasterDevice
 from master_site.serial_device import EXPECTED_COUNT_SIZE, MOTOR_TORQUE_LIMIT
 from telecath.core.joints import Forces
+from transport.serial.board_clock import board_time_us
 from transport.serial.messages import (DUTY_FULL_SCALE, MASTER_FAULT_BITS, AxisConfig, BoardKind, ConfigGet, Error,
                                        ErrorCode, MasterState, MasterTorque, Message, Ping, Pong)
 
@@ -69,7 +70,7 @@ class MasterBoard:
             self.device.update(now)
         q = self.device.measured_js().as_tuple()
         counts = tuple(int(round(v / s)) for v, s in zip(q, self.count_size))
-        return MasterState(board_time_us=int(round(now * 1e6)) & 0xFFFFFFFF, applied_seq=self.applied_seq,
+        return MasterState(board_time_us=board_time_us(now), applied_seq=self.applied_seq,
                            counts=counts, buttons=int(self.device.pedal_pressed()), faults=self._faults)
 
     def handle(self, message: Message, seq: int, now: float) -> list[Message]:

@@ -18,6 +18,11 @@ class BoardClock:
         return (self._wraps * (1 << 32) + board_us) * 1e-6
 
 
+def board_time_us(seconds: float) -> int:
+    """A board clock of ``seconds`` as the 32-bit µs ``board_time_us`` it sends (the inverse of BoardClock)."""
+    return int(round(seconds * 1e6)) & 0xFFFFFFFF
+
+
 def elapsed_us(now_us: int, then_us: int) -> int:
     """Microseconds from board time ``then_us`` to ``now_us`` across a wrap of the 32-bit clock
     (negative when ``then_us`` is later)."""
@@ -53,4 +58,4 @@ class BoardTimeEstimate:
         return host_s - offset
 
 
-__all__ = ["BoardClock", "BoardTimeEstimate", "elapsed_us"]
+__all__ = ["BoardClock", "BoardTimeEstimate", "board_time_us", "elapsed_us"]
